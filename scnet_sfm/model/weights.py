@@ -1,0 +1,85 @@
+"""Weights files: safetensors with the model config in the metadata, strict key checks.
+
+Loading never executes code (no pickle) and never accepts a partial state dict.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from .scnet import SCNet, SCNetConfig
+
+DEFAULT_WEIGHTS = "scnet-small.safetensors"
+
+
+class WeightsError(Exception):
+    """A weights file that cannot be used: missing, corrupt, or for another architecture."""
+
+
+def save_weights(model: SCNet, path: str | Path, metadata: dict | None = None) -> Path:
+    """Write the model's parameters and its config (JSON in the safetensors metadata)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    info = {"config": json.dumps(model.config.to_dict())}
+    info.update({k: str(v) for k, v in (metadata or {}).items()})
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    save_file(state, str(tmp), metadata=info)
+    tmp.replace(path)  # never leave a half-written weights file under the real name
+    return path
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as handle:
+        return dict(handle.metadata() or {})
+
+
+def load_weights(path: str | Path, device: str | torch.device = "cpu") -> SCNet:
+    """Build the model described in the file and load its parameters strictly."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"weights file not found: {path}")
+    try:
+        metadata = read_metadata(path)
+        state = load_file(str(path), device=str(device))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise WeightsError(f"{path} is not a readable safetensors weights file ({error})") from None
+    if "config" not in metadata:
+        raise WeightsError(f"{path} has no SC-Net config in its metadata; not an scnet-sfm file")
+    try:
+        config = SCNetConfig.from_dict(json.loads(metadata["config"]))
+    except ValueError as error:
+        raise WeightsError(f"{path}: invalid model config ({error})") from None
+    model = SCNet(config)
+    missing, unexpected = _key_mismatch(model, state)
+    if missing or unexpected or _shape_mismatch(model, state):
+        raise WeightsError(
+            f"{path} does not match the SC-Net architecture it declares "
+            f"({len(missing)} missing, {len(unexpected)} unexpected or mis-shaped tensors)"
+        )
+    model.load_state_dict(state, strict=True)
+    return model.to(device).eval()
+
+
+def _key_mismatch(model: SCNet, state: dict) -> tuple[set, set]:
+    expected = set(model.state_dict())
+    return expected - set(state), set(state) - expected
+
+
+def _shape_mismatch(model: SCNet, state: dict) -> list[str]:
+    return [k for k, v in model.state_dict().items() if k in state and state[k].shape != v.shape]
+
+
+def default_weights_path() -> Path | None:
+    """The weights shipped inside the package, or None if this build ships none."""
+    candidate = resources.files("scnet_sfm.model") / "weights" / DEFAULT_WEIGHTS
+    path = Path(str(candidate))
+    return path if path.is_file() else None

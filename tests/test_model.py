@@ -1,0 +1,192 @@
+"""SC-Net model, loss and weights: shapes, invariances, gradients, learning, persistence."""
+
+import numpy as np
+import pytest
+import torch
+
+from scnet_sfm.config import ConfigError
+from scnet_sfm.data.synthetic import SyntheticPairOptions, random_batch, random_pair
+from scnet_sfm.model import SCNet, SCNetConfig, weighted_eight_point
+from scnet_sfm.model.loss import LossConfig, scnet_loss
+from scnet_sfm.model.weights import WeightsError, load_weights, save_weights
+
+TINY = SCNetConfig(
+    num_layers=2,
+    grid_size=8,
+    channels=32,
+    num_heads=4,
+    num_patches=4,
+    encoder_depths=(1, 1),
+    bottleneck_depth=1,
+)
+
+
+def make_model(config=TINY, seed=0):
+    torch.manual_seed(seed)
+    return SCNet(config).eval()
+
+
+def random_corr(batch, n, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    return torch.rand(batch, n, 4, generator=generator) * 2 - 1
+
+
+@pytest.mark.parametrize("n", [8, 50, 2000, 5000])
+def test_output_shapes(n):
+    config = SCNetConfig.preset("small")
+    model = make_model(config)
+    with torch.no_grad():
+        out = model(random_corr(2, n))
+    assert out["logits"].shape == (2, n)
+    assert out["weights"].shape == (2, n)
+    assert out["E"].shape == (2, 3, 3)
+    assert len(out["logits_per_layer"]) == config.num_layers
+    assert len(out["E_per_layer"]) == config.num_layers
+    assert torch.isfinite(out["logits"]).all() and torch.isfinite(out["E"]).all()
+
+
+def test_paper_preset_runs():
+    config = SCNetConfig.preset("paper")
+    assert (config.num_layers, config.grid_size, config.channels) == (6, 16, 128)
+    assert (config.num_heads, config.num_patches) == (4, 16)
+    with torch.no_grad():
+        out = make_model(config)(random_corr(1, 300))
+    assert out["logits"].shape == (1, 300)
+    assert len(out["logits_per_layer"]) == 6
+
+
+def test_padding_with_mask_leaves_real_outputs_unchanged():
+    model = make_model()
+    short, long = random_corr(1, 120, seed=1), random_corr(1, 200, seed=2)
+    with torch.no_grad():
+        alone = model(short)
+        padded = torch.cat([short, torch.full((1, 80, 4), float("nan"))], dim=1)
+        batch = torch.cat([padded, long])
+        mask = torch.ones(2, 200, dtype=torch.bool)
+        mask[0, 120:] = False
+        together = model(batch, mask=mask)
+    torch.testing.assert_close(
+        together["logits"][0, :120], alone["logits"][0], atol=1e-4, rtol=1e-4
+    )
+    torch.testing.assert_close(
+        together["weights"][0, :120], alone["weights"][0], atol=1e-6, rtol=1e-4
+    )
+    assert torch.all(together["weights"][0, 120:] == 0)
+    torch.testing.assert_close(
+        together["E"][0] * torch.sign(together["E"][0, 0, 0]),
+        alone["E"][0] * torch.sign(alone["E"][0, 0, 0]),
+        atol=1e-4,
+        rtol=1e-3,
+    )
+
+
+def test_permuting_input_permutes_logits():
+    model = make_model()
+    corr = random_corr(1, 300, seed=3)
+    permutation = torch.randperm(300, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        logits = model(corr)["logits"]
+        permuted = model(corr[:, permutation])["logits"]
+    torch.testing.assert_close(permuted, logits[:, permutation], atol=1e-4, rtol=1e-4)
+
+
+def test_every_parameter_gets_a_gradient():
+    model = make_model().train()
+    corr, distances, essential = map(
+        torch.from_numpy,
+        random_batch(np.random.default_rng(0), 2, SyntheticPairOptions(num_correspondences=200)),
+    )
+    out = model(corr)
+    loss, _ = scnet_loss(out, distances, essential, None, step=10**9, config=LossConfig())
+    loss.backward()
+    missing = [
+        n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0
+    ]
+    assert not missing, missing
+
+
+def test_loss_falls_when_overfitting_one_batch():
+    model = make_model(seed=1).train()
+    corr, distances, essential = map(
+        torch.from_numpy,
+        random_batch(np.random.default_rng(1), 4, SyntheticPairOptions(num_correspondences=256)),
+    )
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    config = LossConfig(regression_start_step=0)
+    losses = []
+    for step in range(40):
+        loss, _ = scnet_loss(model(corr), distances, essential, None, step, config)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:3])
+
+
+def test_weighted_eight_point_recovers_known_essential():
+    pair = random_pair(
+        np.random.default_rng(5),
+        SyntheticPairOptions(num_correspondences=400, inlier_ratio=(0.5, 0.5), noise=0.0),
+    )
+    corr = torch.from_numpy(pair.corr)[None]
+    inliers = torch.from_numpy(pair.distances < 1e-10)[None].float()
+    estimate = weighted_eight_point(corr, inliers)[0].double().numpy()
+    truth = pair.E / np.linalg.norm(pair.E)
+    error = min(np.linalg.norm(estimate - truth), np.linalg.norm(estimate + truth))
+    assert error < 1e-3
+
+
+def test_weighted_eight_point_runs_in_fp32_under_autocast():
+    corr = random_corr(3, 64)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        essential = weighted_eight_point(corr.bfloat16(), torch.ones(3, 64))
+    assert essential.dtype == torch.float32
+
+
+def test_save_and_reload_gives_identical_outputs(tmp_path):
+    model = make_model(seed=2)
+    path = save_weights(model, tmp_path / "m.safetensors")
+    reloaded = load_weights(path)
+    corr = random_corr(2, 333)
+    with torch.no_grad():
+        a, b = model(corr), reloaded(corr)
+    assert torch.equal(a["logits"], b["logits"])
+    assert torch.equal(a["E"], b["E"])
+    assert reloaded.config == model.config
+
+
+def test_weights_errors(tmp_path):
+    with pytest.raises(WeightsError, match="not found"):
+        load_weights(tmp_path / "missing.safetensors")
+    corrupt = tmp_path / "corrupt.safetensors"
+    corrupt.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(WeightsError, match="not a readable"):
+        load_weights(corrupt)
+    path = save_weights(make_model(), tmp_path / "m.safetensors")
+    from safetensors.torch import load_file, save_file
+
+    state = load_file(str(path))
+    state.pop(next(iter(state)))
+    save_file(state, str(tmp_path / "other.safetensors"), metadata={"config": "{}"})
+    with pytest.raises(WeightsError, match="does not match"):
+        load_weights(tmp_path / "other.safetensors")
+
+
+def test_config_rejects_unknown_keys_and_bad_values():
+    with pytest.raises(ConfigError, match="unknown SCNetConfig key"):
+        SCNetConfig.from_dict({"layers": 3})
+    with pytest.raises(ConfigError, match="num_patches"):
+        SCNetConfig(num_patches=15)
+    with pytest.raises(ConfigError, match="unknown model preset"):
+        SCNetConfig.preset("huge")
+    assert SCNetConfig.from_dict({"encoder_depths": [1, 1]}).encoder_depths == (1, 1)
+
+
+@pytest.mark.parametrize("name", ["paper", "small"])
+def test_yaml_presets_match_code_presets(name):
+    from pathlib import Path
+
+    from scnet_sfm.config import load_yaml
+
+    path = Path(__file__).parents[1] / "configs" / "model" / f"{name}.yaml"
+    assert SCNetConfig.from_dict(load_yaml(path)) == SCNetConfig.preset(name)
