@@ -1,0 +1,245 @@
+"""Two-view geometry through pycolmap: normalization, epipolar errors, E/F/H estimation.
+
+Estimation always goes through ``pycolmap.estimate_two_view_geometry`` so that the
+configuration (CALIBRATED, UNCALIBRATED, PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC, WATERMARK,
+DEGENERATE), the matrices and the inlier matches are decided exactly as COLMAP's own geometric
+verification would decide them. In pycolmap 4.2.1 that means CALIBRATED (with E) only when both
+cameras have a prior focal length; otherwise UNCALIBRATED with F (plus E and a refined shared
+camera when both images share one pinhole camera, or E when one side has a prior focal), and
+DEGENERATE for fisheye pairs without a prior focal length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+_CONFIG = pycolmap.TwoViewGeometryConfiguration
+# What COLMAP's estimator returns when it found no usable model.
+_FAILED_CONFIGS = (_CONFIG.UNDEFINED, _CONFIG.DEGENERATE)
+
+
+class GeometryError(ValueError):
+    """Arrays handed to a geometry function do not have the documented shapes or ranges."""
+
+
+@dataclass(frozen=True)
+class GeometryOptions:
+    """Options of two-view geometry estimation (COLMAP's defaults unless noted).
+
+    Attributes:
+        min_num_inliers: fewer inliers than this make a pair DEGENERATE (COLMAP: 15).
+        max_error_px: RANSAC inlier threshold in pixels (COLMAP: 4.0).
+        confidence: RANSAC confidence (COLMAP: 0.999).
+        max_num_trials: RANSAC iteration cap (COLMAP: 10000).
+        random_seed: RANSAC seed. COLMAP's -1 seeds from the clock; a fixed seed makes a
+            re-verified pair (resume, rerun) get exactly the geometry it got before.
+    """
+
+    min_num_inliers: int = 15
+    max_error_px: float = 4.0
+    confidence: float = 0.999
+    max_num_trials: int = 10000
+    random_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.min_num_inliers < 1:
+            raise GeometryError(f"min_num_inliers must be >= 1, got {self.min_num_inliers}")
+        if self.max_error_px <= 0:
+            raise GeometryError(f"max_error_px must be > 0, got {self.max_error_px}")
+        if not 0 < self.confidence < 1:
+            raise GeometryError(f"confidence must be in (0, 1), got {self.confidence}")
+
+    def to_pycolmap(self) -> pycolmap.TwoViewGeometryOptions:
+        """The equivalent pycolmap options, with the relative pose always computed."""
+        options = pycolmap.TwoViewGeometryOptions()
+        options.min_num_inliers = self.min_num_inliers
+        # pycolmap leaves cam2_from_cam1 unset by default; mappers want it.
+        options.compute_relative_pose = True
+        options.ransac.max_error = self.max_error_px
+        options.ransac.confidence = self.confidence
+        options.ransac.max_num_trials = self.max_num_trials
+        options.ransac.random_seed = self.random_seed
+        return options
+
+
+def has_known_focal(camera: pycolmap.Camera) -> bool:
+    """Whether the camera's focal length is a prior (EXIF, calibration) rather than COLMAP's
+    initial guess; only pairs of such cameras can be CALIBRATED."""
+    return bool(camera.has_prior_focal_length)
+
+
+def normalize_keypoints(camera: pycolmap.Camera, points: np.ndarray) -> np.ndarray:
+    """Undistort pixel positions into normalized image coordinates (camera rays at z = 1).
+
+    Uses ``camera.cam_from_img``, which inverts every COLMAP camera model including its
+    distortion. Cameras without a prior focal length are normalized with the focal length
+    they hold, which is COLMAP's initial guess (1.2 * max(width, height) unless set otherwise).
+
+    Args:
+        camera: the camera the points were observed with.
+        points: (N, 2) pixel positions, COLMAP convention (top-left pixel centre at 0.5, 0.5).
+
+    Returns:
+        (N, 2) float64 normalized coordinates. Rows where pycolmap's undistortion fails are
+        NaN; they are kept so that rows stay aligned with the input: mask them.
+    """
+    points = _as_points(points, "points")
+    return np.asarray(camera.cam_from_img(points), dtype=np.float64).reshape(-1, 2)
+
+
+def sampson_error(matrix: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Squared Sampson distance of correspondences to an essential or fundamental matrix.
+
+    Args:
+        matrix: (3, 3) E (with normalized x1, x2) or F (with pixel x1, x2), x2^T M x1 = 0.
+        x1: (N, 2) points in the first image.
+        x2: (N, 2) points in the second image.
+
+    Returns:
+        (N,) float64 squared distances, in the units of the points squared.
+    """
+    line2, line1, residual = _epipolar_terms(matrix, x1, x2)
+    denominator = line2[:, 0] ** 2 + line2[:, 1] ** 2 + line1[:, 0] ** 2 + line1[:, 1] ** 2
+    return residual**2 / denominator
+
+
+def symmetric_epipolar_distance(matrix: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Squared symmetric epipolar distance, as OANet/SC-Net compute their labels.
+
+    A correspondence is a ground-truth inlier when this is below 1e-4 with E and normalized
+    coordinates. The small constant keeps points on an epipole finite, as in OANet.
+
+    Args:
+        matrix: (3, 3) E or F with x2^T M x1 = 0.
+        x1: (N, 2) points in the first image.
+        x2: (N, 2) points in the second image.
+
+    Returns:
+        (N,) float64: residual^2 * (1 / |l2|^2 + 1 / |l1|^2), l2 = M x1 and l1 = M^T x2
+        restricted to their first two components.
+    """
+    line2, line1, residual = _epipolar_terms(matrix, x1, x2)
+    inverse2 = 1.0 / (line2[:, 0] ** 2 + line2[:, 1] ** 2 + 1e-15)
+    inverse1 = 1.0 / (line1[:, 0] ** 2 + line1[:, 1] ** 2 + 1e-15)
+    return residual**2 * (inverse2 + inverse1)
+
+
+def _epipolar_terms(
+    matrix: np.ndarray, x1: np.ndarray, x2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Epipolar lines M x1 (N, 3) in image 2, M^T x2 (N, 3) in image 1, residuals (N,)."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if matrix.shape != (3, 3):
+        raise GeometryError(f"expected a (3, 3) matrix, got shape {matrix.shape}")
+    x1 = _as_points(x1, "x1")
+    x2 = _as_points(x2, "x2")
+    if len(x1) != len(x2):
+        raise GeometryError(f"x1 and x2 must have as many rows, got {len(x1)} and {len(x2)}")
+    homogeneous1 = np.column_stack([x1, np.ones(len(x1))])
+    homogeneous2 = np.column_stack([x2, np.ones(len(x2))])
+    line2 = homogeneous1 @ matrix.T
+    line1 = homogeneous2 @ matrix
+    residual = np.sum(homogeneous2 * line2, axis=1)
+    return line2, line1, residual
+
+
+def estimate_geometry(
+    camera1: pycolmap.Camera,
+    points1: np.ndarray,
+    camera2: pycolmap.Camera,
+    points2: np.ndarray,
+    matches: np.ndarray,
+    options: GeometryOptions | None = None,
+) -> pycolmap.TwoViewGeometry:
+    """Estimate a pair's two-view geometry from matches exactly as COLMAP's verification does.
+
+    Args:
+        camera1: camera of the first image.
+        points1: (K1, 2) keypoint pixel positions of the first image.
+        camera2: camera of the second image.
+        points2: (K2, 2) keypoint pixel positions of the second image.
+        matches: (M, 2) keypoint indices into points1 and points2.
+        options: estimation options (defaults: GeometryOptions()).
+
+    Returns:
+        The geometry, with config, E/F/H as applicable, inlier_matches ((I, 2) rows of
+        ``matches``) and, unless estimation failed, cam2_from_cam1.
+    """
+    options = options or GeometryOptions()
+    points1 = _as_points(points1, "points1")
+    points2 = _as_points(points2, "points2")
+    matches = _as_matches(matches, len(points1), len(points2))
+    return pycolmap.estimate_two_view_geometry(
+        camera1, points1, camera2, points2, matches, options.to_pycolmap()
+    )
+
+
+def geometry_from_inliers(
+    camera1: pycolmap.Camera,
+    points1: np.ndarray,
+    camera2: pycolmap.Camera,
+    points2: np.ndarray,
+    inlier_matches: np.ndarray,
+    options: GeometryOptions | None = None,
+) -> pycolmap.TwoViewGeometry:
+    """Geometry for matches a network already judged inliers (the paper's "threshold" mode).
+
+    COLMAP's estimator runs on the network's inliers only, so config, E/F/H and the relative
+    pose are decided the way COLMAP decides them; the inliers written are exactly the
+    network's, as in the paper, even where a few disagree with that model. The hybrid mode
+    (``estimate_geometry`` on a looser cut) is the one whose inliers agree with one model.
+
+    Args:
+        camera1, points1, camera2, points2: as in ``estimate_geometry``.
+        inlier_matches: (I, 2) the matches the network accepted.
+        options: estimation options (defaults: GeometryOptions()).
+
+    Returns:
+        The geometry with ``inlier_matches`` set to ``inlier_matches``; config stays what
+        pycolmap decided (UNDEFINED / DEGENERATE when no model fits them).
+    """
+    geometry = estimate_geometry(camera1, points1, camera2, points2, inlier_matches, options)
+    if geometry.config not in _FAILED_CONFIGS:
+        geometry.inlier_matches = _as_matches(inlier_matches, len(points1), len(points2))
+    return geometry
+
+
+def is_verified(geometry: pycolmap.TwoViewGeometry, options: GeometryOptions | None = None) -> bool:
+    """Whether COLMAP would keep this geometry: a model was found with enough inliers.
+
+    COLMAP's matcher replaces a geometry with fewer than min_num_inliers inliers by an empty
+    one; a pair failing this check should be written as rejected (None).
+    """
+    options = options or GeometryOptions()
+    return (
+        geometry.config not in _FAILED_CONFIGS
+        and len(geometry.inlier_matches) >= options.min_num_inliers
+    )
+
+
+def _as_points(points: np.ndarray, name: str) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise GeometryError(f"{name} must have shape (N, 2), got {points.shape}")
+    return np.ascontiguousarray(points)
+
+
+def _as_matches(matches: np.ndarray, num_points1: int, num_points2: int) -> np.ndarray:
+    matches = np.asarray(matches)
+    if matches.ndim != 2 or matches.shape[1] != 2 or not np.issubdtype(matches.dtype, np.integer):
+        raise GeometryError(
+            f"matches must be an integer array of shape (M, 2), got {matches.shape}"
+        )
+    # pycolmap does not bound-check match indices: an index past the keypoints segfaults.
+    if len(matches) and (
+        matches.min() < 0
+        or matches[:, 0].max() >= num_points1
+        or matches[:, 1].max() >= num_points2
+    ):
+        raise GeometryError(
+            f"match indices out of range for {num_points1} and {num_points2} keypoints"
+        )
+    return np.ascontiguousarray(matches, dtype=np.uint32)

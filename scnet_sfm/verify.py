@@ -1,0 +1,333 @@
+"""SC-Net verification of a COLMAP database: raw matches in, two-view geometries out.
+
+``verify_database(path, VerifyOptions()) -> VerifyReport`` reads every matched pair, scores its
+matches with SC-Net in batches, decides the inliers, estimates the geometry with pycolmap and
+writes one ``TwoViewGeometry`` per accepted pair (a rejected pair gets none). Raw matches are
+never touched. Writes go in one transaction per batch and a sidecar journal records finished
+pairs, so an interrupted run leaves a consistent database and a re-run resumes.
+
+Inlier modes:
+- ``threshold``: the paper's rule, logit > ``logit_threshold``; pycolmap then estimates E / F / H
+  and the configuration on those inliers only.
+- ``hybrid``: SC-Net prunes (logit > ``prune_threshold``, a looser cut), pycolmap's robust
+  estimator runs on what is kept, so the final inliers agree with one geometric model.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import torch
+
+from . import colmap_io
+from .colmap_io import ColmapDatabase, DatabaseError, ImagePair
+from .geometry import (
+    GeometryOptions,
+    estimate_geometry,
+    geometry_from_inliers,
+    is_verified,
+    normalize_keypoints,
+)
+from .model.scnet import SCNet
+from .model.weights import WeightsError, default_weights_path, load_weights
+
+MIN_CORRESPONDENCES = 8  # the 8-point minimum: fewer matches cannot define a geometry
+MODES = ("hybrid", "threshold")
+PairCallback = Callable[["PairInput", np.ndarray, "pycolmap.TwoViewGeometry | None"], None]
+
+
+@dataclass(frozen=True)
+class VerifyOptions:
+    """Options of :func:`verify_database`.
+
+    Attributes:
+        weights: SC-Net weights file; None uses the weights shipped with the package.
+        device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
+        batch_size: pairs per forward pass and per database transaction.
+        mode: ``hybrid`` (default, see README for the measurements) or ``threshold``.
+        logit_threshold: inlier cut of the ``threshold`` mode (paper: 0).
+        prune_threshold: keep cut of the ``hybrid`` mode; below 0 so that borderline inliers
+            reach the robust estimator, which then decides.
+        geometry: pycolmap estimation options (COLMAP's defaults: 15 inliers, 4 px).
+        overwrite: re-verify pairs this tool already verified.
+        dry_run: score and estimate but write nothing.
+        backup: copy the database before changing it in place.
+        output: write into a copy at this path instead of changing the input.
+        progress: show a progress bar on stderr.
+    """
+
+    weights: Path | None = None
+    device: str = "auto"
+    batch_size: int = 16
+    mode: str = "hybrid"
+    logit_threshold: float = 0.0
+    prune_threshold: float = -2.0
+    geometry: GeometryOptions = field(default_factory=GeometryOptions)
+    overwrite: bool = False
+    dry_run: bool = False
+    backup: bool = True
+    output: Path | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+
+@dataclass
+class VerifyReport:
+    """What a run did; ``to_dict`` gives the ``--json`` summary."""
+
+    database: str
+    pairs_total: int = 0
+    pairs_skipped: int = 0
+    pairs_verified: int = 0
+    pairs_rejected: int = 0
+    inliers: int = 0
+    matches: int = 0
+    seconds: float = 0.0
+    dry_run: bool = False
+    backup: str | None = None
+    mode: str = "hybrid"
+    device: str = "cpu"
+
+    @property
+    def pairs_per_second(self) -> float:
+        processed = self.pairs_verified + self.pairs_rejected
+        return processed / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "pairs_per_second": round(self.pairs_per_second, 3)}
+
+    def summary(self) -> str:
+        return (
+            f"{self.pairs_verified} pairs verified, {self.pairs_rejected} rejected, "
+            f"{self.pairs_skipped} skipped (already verified) of {self.pairs_total}; "
+            f"{self.inliers} inliers of {self.matches} matches; "
+            f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
+            + (" (dry run: nothing written)" if self.dry_run else "")
+        )
+
+
+@dataclass(frozen=True)
+class PairInput:
+    """One pair ready for scoring: normalized correspondences and the matches behind them."""
+
+    pair: ImagePair
+    corr: np.ndarray  # [M, 4] float32
+    valid: np.ndarray  # [M] bool: both keypoints could be normalized
+    keypoints1: np.ndarray  # [K1, 2] pixel keypoints of image 1 (all of them)
+    keypoints2: np.ndarray  # [K2, 2]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda was asked for but no CUDA device is available")
+    return torch.device(name)
+
+
+def load_model(weights: Path | None, device: torch.device) -> SCNet:
+    path = weights or default_weights_path()
+    if path is None:
+        raise WeightsError("this scnet-sfm build ships no default weights; pass --weights FILE")
+    return load_weights(path, device=device)
+
+
+def score_pairs(model: SCNet, inputs: list[PairInput], device: torch.device) -> list[np.ndarray]:
+    """Inlier logits for each pair, scored whole (no match dropped). Returns [M_i] arrays.
+
+    Pairs are sorted by size and padded with a mask within a forward pass; the model is
+    invariant to that padding.
+    """
+    logits: list[np.ndarray | None] = [None] * len(inputs)
+    order = sorted(range(len(inputs)), key=lambda i: len(inputs[i].corr))
+    longest = max((len(inputs[i].corr) for i in order), default=0)
+    corr = torch.zeros(len(order), longest, 4)
+    mask = torch.zeros(len(order), longest, dtype=torch.bool)
+    for row, index in enumerate(order):
+        count = len(inputs[index].corr)
+        corr[row, :count] = torch.from_numpy(inputs[index].corr)
+        mask[row, :count] = True
+    with torch.inference_mode():
+        out = model(corr.to(device), mask.to(device))["logits"].float().cpu().numpy()
+    for row, index in enumerate(order):
+        logits[index] = out[row, : len(inputs[index].corr)]
+    return logits
+
+
+class PairReader:
+    """Reads pairs as model inputs: matched keypoints normalized through their cameras."""
+
+    def __init__(self, db: ColmapDatabase, cache_size: int = 64):
+        self.db = db
+        self.cache_size = cache_size
+        self._normalized: OrderedDict[int, np.ndarray] = OrderedDict()
+
+    def camera(self, image_id: int) -> pycolmap.Camera:
+        return self.db.camera_of(image_id)
+
+    def keypoints(self, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """(pixel [K, 2], normalized [K, 2]); a bounded LRU cache, as pairs share images."""
+        pixels = self.db.keypoints(image_id)
+        if image_id in self._normalized:
+            self._normalized.move_to_end(image_id)
+        else:
+            self._normalized[image_id] = normalize_keypoints(self.camera(image_id), pixels)
+            if len(self._normalized) > self.cache_size:
+                self._normalized.popitem(last=False)
+        return pixels, self._normalized[image_id]
+
+    def read(self, pair: ImagePair) -> PairInput:
+        pixels1, normalized1 = self.keypoints(pair.image_id1)
+        pixels2, normalized2 = self.keypoints(pair.image_id2)
+        i1, i2 = pair.matches[:, 0], pair.matches[:, 1]
+        corr = np.hstack([normalized1[i1], normalized2[i2]]).astype(np.float32)
+        # cam_from_img gives NaN where a distortion model cannot be inverted: such a match can
+        # only be an outlier, so it enters the model at the origin and is never kept.
+        valid = np.isfinite(corr).all(axis=1)
+        corr[~valid] = 0.0
+        return PairInput(pair, corr, valid, pixels1, pixels2)
+
+
+def decide_geometry(
+    reader: PairReader, item: PairInput, logits: np.ndarray, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """Inliers and geometry of one pair, or None when the pair fails (too few inliers)."""
+    threshold = options.logit_threshold if options.mode == "threshold" else options.prune_threshold
+    keep = (logits > threshold) & item.valid
+    if keep.sum() < options.geometry.min_num_inliers:
+        return None
+    estimate = geometry_from_inliers if options.mode == "threshold" else estimate_geometry
+    geometry = estimate(
+        reader.camera(item.pair.image_id1),
+        item.keypoints1,
+        reader.camera(item.pair.image_id2),
+        item.keypoints2,
+        item.pair.matches[keep],
+        options.geometry,
+    )
+    return geometry if is_verified(geometry, options.geometry) else None
+
+
+def batches(items: list, size: int) -> Iterator[list]:
+    for start in range(0, len(items), size):
+        yield items[start : start + size]
+
+
+def prepare_target(path: Path, options: VerifyOptions, scratch: Path) -> tuple[Path, str | None]:
+    """The database to work on and the backup made, if any.
+
+    pycolmap writes the file header whenever it opens a database, so a dry run works on a
+    scratch copy (with the journal, to report what a real run would skip).
+    """
+    if options.dry_run:
+        target = scratch / path.name
+        colmap_io.copy_database(path, target)
+        journal = colmap_io.journal_path(path)
+        if journal.exists():
+            shutil.copyfile(journal, colmap_io.journal_path(target))
+        return target, None
+    if options.output is not None:
+        if options.output.exists():
+            raise DatabaseError(f"--output {options.output} exists; choose a new path")
+        colmap_io.copy_database(path, options.output)
+        return options.output, None
+    if not options.backup:
+        return path, None
+    return path, str(colmap_io.backup_database(path))
+
+
+def verify_database(
+    path: str | Path,
+    options: VerifyOptions | None = None,
+    on_pair: PairCallback | None = None,
+) -> VerifyReport:
+    """Verify every matched pair of a COLMAP database with SC-Net. See the module docstring.
+
+    ``on_pair(item, logits, geometry)`` is called for each scored pair (e.g. to log it to
+    rerun). Input a user must fix raises DatabaseError / WeightsError before anything is
+    written, and leaves the database byte-identical.
+    """
+    options = options or VerifyOptions()
+    path = Path(path)
+    start = time.perf_counter()
+    colmap_io.check_database(path)
+    colmap_io.check_keypoints(path)
+    device = resolve_device(options.device)
+    model = load_model(options.weights, device)
+    with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
+        target, backup = prepare_target(path, options, Path(scratch))
+        report = VerifyReport(
+            database=str(path if options.dry_run else target),
+            dry_run=options.dry_run,
+            backup=backup,
+            mode=options.mode,
+            device=str(device),
+        )
+        if options.overwrite and not options.dry_run:
+            colmap_io.reset_journal(target)
+        with ColmapDatabase(target) as db:
+            run_batches(db, model, options, device, report, on_pair)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def run_batches(db, model, options, device, report, on_pair) -> None:
+    """Verify the pairs not yet done, one transaction (and journal line) per batch."""
+    reader = PairReader(db)
+    pair_ids = db.pair_ids()
+    done = set() if options.overwrite else db.completed_pair_ids()
+    todo = [pair_id for pair_id in pair_ids if pair_id not in done]
+    report.pairs_total = len(pair_ids)
+    report.pairs_skipped = len(pair_ids) - len(todo)
+    with progress_bar(len(todo), options.progress) as progress:
+        for chunk_ids in batches(todo, options.batch_size):
+            results = verify_chunk(
+                model, reader, list(db.iter_pairs(chunk_ids)), options, device, on_pair
+            )
+            if not options.dry_run:
+                items = [(p.image_id1, p.image_id2, g) for p, g in results]
+                colmap_io.append_journal(db.path, db.write_geometries(items))
+            for pair, geometry in results:
+                report.matches += len(pair.matches)
+                if geometry is None:
+                    report.pairs_rejected += 1
+                else:
+                    report.pairs_verified += 1
+                    report.inliers += len(geometry.inlier_matches)
+            progress.update(len(chunk_ids))
+
+
+def verify_chunk(model, reader, chunk, options, device, on_pair):
+    """Score one batch of pairs and decide each; returns [(ImagePair, geometry or None)]."""
+    scorable = [p for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
+    inputs = [reader.read(p) for p in scorable]
+    logits = score_pairs(model, inputs, device) if inputs else []
+    decided = {}
+    for item, pair_logits in zip(inputs, logits, strict=True):
+        geometry = decide_geometry(reader, item, pair_logits, options)
+        decided[item.pair.pair_id] = geometry
+        if on_pair is not None:
+            on_pair(item, pair_logits, geometry)
+    return [(p, decided.get(p.pair_id)) for p in chunk]
+
+
+def progress_bar(total: int, enabled: bool):
+    """A tqdm bar on stderr (a context manager)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="pair", desc="verify", disable=not enabled, leave=False)
