@@ -121,3 +121,7 @@ def verify(
     )
     report = verify_database(database, options)
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+if __name__ == "__main__":
+    main()

@@ -19,6 +19,8 @@ import pycolmap
 _CONFIG = pycolmap.TwoViewGeometryConfiguration
 # What COLMAP's estimator returns when it found no usable model.
 _FAILED_CONFIGS = (_CONFIG.UNDEFINED, _CONFIG.DEGENERATE)
+# Configurations whose model is the homography H (no usable epipolar geometry).
+_HOMOGRAPHY_CONFIGS = (_CONFIG.PLANAR, _CONFIG.PANORAMIC, _CONFIG.PLANAR_OR_PANORAMIC)
 
 
 class GeometryError(ValueError):
@@ -205,6 +207,34 @@ def geometry_from_inliers(
     if geometry.config not in _FAILED_CONFIGS:
         geometry.inlier_matches = _as_matches(inlier_matches, len(points1), len(points2))
     return geometry
+
+
+def consistent_matches(
+    geometry: pycolmap.TwoViewGeometry,
+    points1: np.ndarray,
+    points2: np.ndarray,
+    matches: np.ndarray,
+    max_error_px: float,
+) -> np.ndarray:
+    """Which matches a verified geometry explains within ``max_error_px`` (pixels).
+
+    Sampson distance to F for epipolar configurations, symmetric-free forward transfer error
+    of H for PLANAR / PANORAMIC ones, the residuals COLMAP's estimators threshold. Used by the
+    hybrid mode to give back the inliers that pruning dropped once the model is known.
+
+    Returns:
+        (M,) bool mask over ``matches``.
+    """
+    matches = _as_matches(matches, len(points1), len(points2))
+    x1 = _as_points(points1, "points1")[matches[:, 0]]
+    x2 = _as_points(points2, "points2")[matches[:, 1]]
+    if geometry.config in _HOMOGRAPHY_CONFIGS:
+        projected = np.column_stack([x1, np.ones(len(x1))]) @ np.asarray(geometry.H).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            error = np.sum((projected[:, :2] / projected[:, 2:] - x2) ** 2, axis=1)
+    else:
+        error = sampson_error(np.asarray(geometry.F), x1, x2)
+    return np.nan_to_num(error, nan=np.inf) < max_error_px**2
 
 
 def is_verified(geometry: pycolmap.TwoViewGeometry, options: GeometryOptions | None = None) -> bool:

@@ -31,6 +31,7 @@ from . import colmap_io
 from .colmap_io import ColmapDatabase, DatabaseError, ImagePair
 from .geometry import (
     GeometryOptions,
+    consistent_matches,
     estimate_geometry,
     geometry_from_inliers,
     is_verified,
@@ -206,21 +207,37 @@ class PairReader:
 def decide_geometry(
     reader: PairReader, item: PairInput, logits: np.ndarray, options: VerifyOptions
 ) -> pycolmap.TwoViewGeometry | None:
-    """Inliers and geometry of one pair, or None when the pair fails (too few inliers)."""
+    """Inliers and geometry of one pair, or None when the pair fails (too few inliers).
+
+    threshold: pycolmap's estimator on the matches with logit > ``logit_threshold``, written
+    with exactly those inliers. hybrid: pycolmap's robust estimator on the matches with
+    logit > ``prune_threshold``; every raw match the found model explains is then collected
+    (pruning may drop true inliers the network was unsure of) and the estimator runs once
+    more on that nearly outlier-free set, so the final inliers are COLMAP's for one model.
+    """
     threshold = options.logit_threshold if options.mode == "threshold" else options.prune_threshold
     keep = (logits > threshold) & item.valid
     if keep.sum() < options.geometry.min_num_inliers:
         return None
-    estimate = geometry_from_inliers if options.mode == "threshold" else estimate_geometry
-    geometry = estimate(
-        reader.camera(item.pair.image_id1),
-        item.keypoints1,
-        reader.camera(item.pair.image_id2),
-        item.keypoints2,
-        item.pair.matches[keep],
-        options.geometry,
+    cameras = (reader.camera(item.pair.image_id1), reader.camera(item.pair.image_id2))
+    inputs = (cameras[0], item.keypoints1, cameras[1], item.keypoints2)
+    if options.mode == "threshold":
+        geometry = geometry_from_inliers(*inputs, item.pair.matches[keep], options.geometry)
+        return geometry if is_verified(geometry, options.geometry) else None
+    geometry = estimate_geometry(*inputs, item.pair.matches[keep], options.geometry)
+    if not is_verified(geometry, options.geometry):
+        return None
+    explained = consistent_matches(
+        geometry, item.keypoints1, item.keypoints2, item.pair.matches, options.geometry.max_error_px
     )
-    return geometry if is_verified(geometry, options.geometry) else None
+    refined = estimate_geometry(
+        *inputs, item.pair.matches[explained & item.valid], options.geometry
+    )
+    if is_verified(refined, options.geometry) and len(refined.inlier_matches) >= len(
+        geometry.inlier_matches
+    ):
+        return refined
+    return geometry
 
 
 def batches(items: list, size: int) -> Iterator[list]:

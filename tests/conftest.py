@@ -79,3 +79,76 @@ def make_scene(tmp_path: Path) -> Callable[..., SyntheticScene]:
 def synthetic_scene(make_scene: Callable[..., SyntheticScene]) -> SyntheticScene:
     """Six images (two cameras with prior focal lengths), 300 points, 70 % inlier matches."""
     return make_scene()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # One intra-op thread: the kill test runs a second torch process, and two processes that
+    # each spin two OpenMP threads on two cores run 30x slower than one thread each.
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def labelled_pairs(scene: SyntheticScene) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(corr [M, 4], distances [M]) per pair, normalized exactly as verify normalizes.
+
+    The synthesizer's truth is exact, so true inliers get distance 0 and outliers 1.
+    """
+    from scnet_sfm.colmap_io import ColmapDatabase
+    from scnet_sfm.verify import PairReader
+
+    pairs = []
+    with ColmapDatabase(scene.database_path) as db:
+        reader = PairReader(db)
+        for pair in db.iter_pairs():
+            truth = {tuple(row) for row in scene.true_inliers[pair.pair_id]}
+            inlier = np.array([tuple(row) in truth for row in pair.matches])
+            pairs.append((reader.read(pair).corr, np.where(inlier, 0.0, 1.0).astype(np.float32)))
+    return pairs
+
+
+@pytest.fixture(scope="session")
+def tiny_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny SC-Net trained for ~30 s on synthetic scenes of other seeds than the tests'.
+
+    Enough to separate inliers from outliers on synthesize_dataset scenes (wide baselines
+    around an object), so verification tests measure the pipeline, not a random network.
+    """
+    import torch
+
+    from scnet_sfm.model import SCNet, SCNetConfig
+    from scnet_sfm.model.loss import LossConfig, scnet_loss
+    from scnet_sfm.model.weights import save_weights
+
+    folder = tmp_path_factory.mktemp("tiny-model")
+    data = []
+    for seed, ratio in ((100, 0.3), (101, 0.6)):
+        scene = make_synthetic_database(
+            folder / f"train-{seed}.db", inlier_match_ratio=ratio, images_per_camera=4, seed=seed
+        )
+        data += labelled_pairs(scene)
+    torch.manual_seed(0)
+    config = SCNetConfig(
+        num_layers=2,
+        grid_size=8,
+        channels=32,
+        num_heads=4,
+        num_patches=4,
+        encoder_depths=(1, 1),
+        bottleneck_depth=1,
+    )
+    model = SCNet(config).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    loss_config = LossConfig(regression_start_step=10**9)  # labels only: no true E needed
+    for step in range(150):
+        chosen = [data[i] for i in rng.choice(len(data), 8)]
+        n = min(len(corr) for corr, _ in chosen)
+        corr = torch.from_numpy(np.stack([c[:n] for c, _ in chosen]))
+        distances = torch.from_numpy(np.stack([d[:n] for _, d in chosen]))
+        essential = torch.eye(3).expand(len(chosen), 3, 3)
+        loss, _ = scnet_loss(model(corr), distances, essential, None, step, loss_config)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return save_weights(model.eval(), folder / "tiny.safetensors")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sqlite3
 import subprocess
@@ -35,12 +36,12 @@ def folder_state(path: Path) -> tuple[bytes, list[str]]:
 
 
 def matches_table(path: Path) -> list[tuple]:
-    with sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True) as connection:
+    with contextlib.closing(sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True)) as connection:
         return connection.execute("SELECT * FROM matches ORDER BY pair_id").fetchall()
 
 
 def sql(path: Path, statement: str, *parameters: object) -> None:
-    with sqlite3.connect(path) as connection:
+    with contextlib.closing(sqlite3.connect(path)) as connection, connection:
         connection.execute(statement, parameters)
     connection.close()
 
@@ -165,7 +166,9 @@ def test_backup_of_a_wal_database_is_consistent_and_never_overwrites(synthetic_s
     assert folder_state(path)[0] == before[0]
     for backup in (first, second):
         assert not Path(f"{backup}-wal").exists()
-        with sqlite3.connect(f"{backup.as_uri()}?mode=ro", uri=True) as connection:
+        with contextlib.closing(
+            sqlite3.connect(f"{backup.as_uri()}?mode=ro", uri=True)
+        ) as connection:
             assert connection.execute("PRAGMA integrity_check").fetchone() == ("ok",)
             name = connection.execute("SELECT name FROM images WHERE image_id = 1").fetchone()
         assert name == ("renamed.png",)  # the committed WAL content is in the copy
@@ -421,7 +424,7 @@ def test_sigkill_during_writes_leaves_a_sound_database(synthetic_scene, batches_
         writer.wait()
         writer.stdout.close()
 
-    with sqlite3.connect(path) as connection:
+    with contextlib.closing(sqlite3.connect(path)) as connection, connection:
         assert connection.execute("PRAGMA integrity_check").fetchone() == ("ok",)
     connection.close()
     assert matches_table(path) == raw_before

@@ -1,0 +1,289 @@
+"""`scnet-sfm verify`: accuracy on synthetic databases, safety on bad input, resume after kill."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from scnet_sfm.cli import main
+from scnet_sfm.colmap_io import ColmapDatabase, journal_path
+from scnet_sfm.verify import VerifyOptions, verify_database
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def run_cli(*args: str):
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    return result
+
+
+def written_inliers(path: Path) -> dict[int, set[tuple[int, int]]]:
+    with ColmapDatabase(path) as db:
+        result = {}
+        for pair_id in db.pair_ids():
+            geometry = db.geometry(*pycolmap.pair_id_to_image_pair(pair_id))
+            if geometry is not None:
+                result[pair_id] = {tuple(r) for r in np.asarray(geometry.inlier_matches)}
+        return result
+
+
+def raw_matches(path: Path) -> dict[int, bytes]:
+    with ColmapDatabase(path) as db:
+        return {p.pair_id: p.matches.tobytes() for p in db.iter_pairs()}
+
+
+def precision_recall(scene, written) -> tuple[float, float]:
+    tp = fp = fn = 0
+    for pair_id, truth in scene.true_inliers.items():
+        truth = {tuple(r) for r in truth}
+        found = written.get(pair_id, set())
+        tp += len(found & truth)
+        fp += len(found - truth)
+        fn += len(truth - found)
+    return tp / max(tp + fp, 1), tp / max(tp + fn, 1)
+
+
+@pytest.mark.parametrize(
+    ("mode", "min_precision", "min_recall"),
+    [
+        ("hybrid", 0.97, 0.9),
+        ("threshold", 0.75, 0.7),
+    ],
+)
+def test_verify_recovers_true_inliers_and_mapping_registers_all(
+    make_scene, tiny_weights, tmp_path, mode, min_precision, min_recall
+):
+    scene = make_scene(inlier_match_ratio=0.4, images_per_camera=4)
+    matches_before = raw_matches(scene.database_path)
+    report = verify_database(
+        scene.database_path, VerifyOptions(weights=tiny_weights, mode=mode, progress=False)
+    )
+    assert report.pairs_total == len(scene.true_inliers)
+    assert report.pairs_verified == report.pairs_total
+    precision, recall = precision_recall(scene, written_inliers(scene.database_path))
+    assert precision >= min_precision and recall >= min_recall, (precision, recall)
+    assert raw_matches(scene.database_path) == matches_before
+    assert Path(report.backup).is_file()
+
+    output = tmp_path / f"sparse-{mode}"
+    output.mkdir()
+    models = pycolmap.incremental_mapping(scene.database_path, tmp_path, output)
+    assert len(models) == 1
+    assert models[0].num_reg_images() == scene.reconstruction.num_reg_images()
+
+
+def test_cli_verify_json_summary_and_output_copy(synthetic_scene, tiny_weights, tmp_path):
+    before = digest(synthetic_scene.database_path)
+    out = tmp_path / "verified.db"
+    result = run_cli(
+        "verify",
+        synthetic_scene.database_path,
+        "--weights",
+        tiny_weights,
+        "--output",
+        out,
+        "--json",
+    )
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["pairs_verified"] == len(synthetic_scene.true_inliers)
+    assert summary["pairs_per_second"] > 0
+    assert digest(synthetic_scene.database_path) == before  # the input is untouched
+    assert len(written_inliers(out)) == len(synthetic_scene.true_inliers)
+
+
+def test_dry_run_writes_nothing(synthetic_scene, tiny_weights):
+    before = digest(synthetic_scene.database_path)
+    result = run_cli(
+        "verify", synthetic_scene.database_path, "--weights", tiny_weights, "--dry-run"
+    )
+    assert result.exit_code == 0, result.output
+    assert "dry run" in result.stdout
+    assert digest(synthetic_scene.database_path) == before
+    assert not journal_path(synthetic_scene.database_path).exists()
+    assert not list(synthetic_scene.database_path.parent.glob("*.bak*"))
+
+
+def test_rerun_skips_verified_pairs_unless_overwrite(synthetic_scene, tiny_weights):
+    options = VerifyOptions(weights=tiny_weights, progress=False, backup=False)
+    first = verify_database(synthetic_scene.database_path, options)
+    again = verify_database(synthetic_scene.database_path, options)
+    assert again.pairs_skipped == first.pairs_total
+    assert again.pairs_verified + again.pairs_rejected == 0
+    forced = verify_database(
+        synthetic_scene.database_path,
+        VerifyOptions(weights=tiny_weights, progress=False, backup=False, overwrite=True),
+    )
+    assert forced.pairs_verified == first.pairs_verified
+
+
+def test_pairs_with_fewer_than_eight_matches_are_rejected(synthetic_scene, tiny_weights):
+    path = synthetic_scene.database_path
+    pair_id = min(synthetic_scene.true_inliers)
+    image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+    with pycolmap.Database.open(path) as db:
+        few = np.asarray(db.read_matches(image_id1, image_id2))[:5]
+        db.delete_matches(image_id1, image_id2)
+        db.write_matches(image_id1, image_id2, few)
+    report = verify_database(path, VerifyOptions(weights=tiny_weights, progress=False))
+    assert report.pairs_rejected >= 1
+    assert pair_id not in written_inliers(path)
+
+
+# ------------------------------------------------------------------------------- bad input
+
+
+def make_not_colmap(tmp_path: Path) -> Path:
+    path = tmp_path / "other.db"
+    with contextlib.closing(sqlite3.connect(path)) as connection, connection:
+        connection.execute("CREATE TABLE things (x INTEGER)")
+    return path
+
+
+def make_no_matches(make_scene) -> Path:
+    path = make_scene("empty.db").database_path
+    with pycolmap.Database.open(path) as db:
+        db.clear_matches()
+    return path
+
+
+def make_nan_keypoints(make_scene) -> Path:
+    path = make_scene("nan.db").database_path
+    with pycolmap.Database.open(path) as db:
+        keypoints = np.asarray(db.read_keypoints(1)).copy()
+        keypoints[3, 0] = np.nan
+        keypoints[4, 1] = np.inf
+        db.update_keypoints(1, keypoints.astype(np.float32))
+    return path
+
+
+def make_missing_keypoints(make_scene) -> Path:
+    path = make_scene("nokp.db").database_path
+    with contextlib.closing(sqlite3.connect(path)) as connection, connection:
+        connection.execute("DELETE FROM keypoints WHERE image_id = 2")
+    return path
+
+
+BAD_DATABASES = {
+    "missing": (lambda t, m: t / "nope.db", "not found"),
+    "directory": (lambda t, m: t, "is a directory"),
+    "not sqlite": (
+        lambda t, m: (t / "x.db").write_bytes(b"hello" * 100) and t / "x.db",
+        "not an SQLite file",
+    ),
+    "not colmap": (lambda t, m: make_not_colmap(t), "not a COLMAP database"),
+    "no matches": (lambda t, m: make_no_matches(m), "no matches"),
+    "nan keypoints": (lambda t, m: make_nan_keypoints(m), "NaN or infinite keypoints"),
+    "no keypoints": (lambda t, m: make_missing_keypoints(m), "have no keypoints"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_DATABASES))
+def test_bad_database_is_one_line_and_unchanged(case, tmp_path, make_scene, tiny_weights):
+    build, message = BAD_DATABASES[case]
+    path = build(tmp_path, make_scene)
+    before = digest(path) if Path(path).is_file() else None
+    listing = sorted(p.name for p in Path(tmp_path).iterdir())
+    result = run_cli("verify", path, "--weights", tiny_weights)
+    assert result.exit_code == 1
+    assert message in result.stderr
+    assert "Traceback" not in result.output
+    assert len(result.stderr.strip().splitlines()) == 1
+    if before is not None:
+        assert digest(path) == before
+    assert sorted(p.name for p in Path(tmp_path).iterdir()) == listing  # no backup, no journal
+
+
+def test_locked_database_is_refused_unchanged(synthetic_scene, tiny_weights):
+    path = synthetic_scene.database_path
+    before = digest(path)
+    holder = sqlite3.connect(path, isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")
+    try:
+        result = run_cli("verify", path, "--weights", tiny_weights)
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    assert result.exit_code == 1
+    assert "locked by another process" in result.stderr
+    assert digest(path) == before
+
+
+@pytest.mark.parametrize("kind", ["missing", "corrupt", "other architecture"])
+def test_bad_weights_are_one_line_and_database_unchanged(kind, synthetic_scene, tmp_path):
+    weights = tmp_path / "w.safetensors"
+    if kind == "corrupt":
+        weights.write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}garbage")
+    elif kind == "other architecture":
+        from safetensors.numpy import save_file
+
+        save_file(
+            {"layer.weight": np.zeros((2, 2), np.float32)}, str(weights), metadata={"config": "{}"}
+        )
+    before = digest(synthetic_scene.database_path)
+    result = run_cli("verify", synthetic_scene.database_path, "--weights", weights)
+    assert result.exit_code == 1
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in result.output
+    assert digest(synthetic_scene.database_path) == before
+    assert not list(synthetic_scene.database_path.parent.glob("*.bak*"))
+
+
+# ------------------------------------------------------------------------------- kill -9
+
+
+def test_kill_during_run_leaves_consistent_database_and_rerun_completes(
+    make_scene, tiny_weights, tmp_path
+):
+    scene = make_scene(images_per_camera=5)  # 10 images, 45 pairs
+    path = scene.database_path
+    matches_before = raw_matches(path)
+    command = [
+        sys.executable,
+        "-m",
+        "scnet_sfm.cli",
+        "verify",
+        str(path),
+        "--weights",
+        str(tiny_weights),
+        "--batch-size",
+        "1",
+        "--quiet",
+        "--no-backup",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    journal = journal_path(path)
+    deadline = time.time() + 120
+    while time.time() < deadline and process.poll() is None:
+        if journal.exists() and journal.read_text().count("\n") >= 3:
+            break
+        time.sleep(0.01)
+    assert process.poll() is None, "verify finished before it could be killed"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+
+    with contextlib.closing(sqlite3.connect(path)) as connection, connection:
+        assert connection.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    assert raw_matches(path) == matches_before
+    report = verify_database(
+        path, VerifyOptions(weights=tiny_weights, progress=False, backup=False)
+    )
+    assert report.pairs_skipped >= 3
+    assert report.pairs_skipped + report.pairs_verified + report.pairs_rejected == 45
+    assert len(written_inliers(path)) == report.pairs_skipped + report.pairs_verified
