@@ -1,0 +1,163 @@
+"""Benchmark `scnet-sfm verify` against pycolmap's geometric_verification on the same matches.
+
+    python pipelines/bench_verify.py [--pairs 1000] [--memory-pairs 1000,10000] [--out DIR]
+
+Makes raw-match databases with pycolmap's synthesizer (exhaustive pairs, 30 % outlier matches),
+then, on CPU, times pycolmap.geometric_verification and verify_database on copies of the same
+database, for the ``small`` and ``paper`` presets (the shipped weights for ``small`` when the
+package has them, else a randomly initialized model: the network's cost does not depend on its
+weights). Peak RSS is measured in a fresh subprocess per run, so it is that run's own.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import click
+import pycolmap
+import torch
+
+from scnet_sfm.colmap_io import copy_database
+from scnet_sfm.model import SCNet, SCNetConfig
+from scnet_sfm.model.weights import default_weights_path, load_weights, save_weights
+from scnet_sfm.verify import VerifyOptions, verify_database
+
+
+def images_for_pairs(pairs: int) -> int:
+    """Smallest n with n (n - 1) / 2 >= pairs (exhaustive matching)."""
+    return math.ceil((1 + math.sqrt(1 + 8 * pairs)) / 2)
+
+
+def make_database(path: Path, pairs: int, points: int = 400) -> Path:
+    if path.exists():
+        return path
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 1
+    options.num_cameras_per_rig = 1
+    options.num_frames_per_rig = images_for_pairs(pairs)
+    options.num_points3D = points
+    options.inlier_match_ratio = 0.7
+    options.camera_has_prior_focal_length = True
+    options.match_config = pycolmap.SyntheticDatasetMatchConfig.EXHAUSTIVE
+    partial = path.with_suffix(".partial")
+    partial.unlink(missing_ok=True)
+    with pycolmap.Database.open(partial) as database:
+        pycolmap.synthesize_dataset(options, database)
+        database.clear_two_view_geometries()
+    partial.rename(path)
+    return path
+
+
+def preset_weights(preset: str, folder: Path) -> Path:
+    shipped = default_weights_path()
+    if (
+        preset == "small"
+        and shipped is not None
+        and load_weights(shipped).config == SCNetConfig.preset("small")
+    ):
+        return shipped
+    torch.manual_seed(0)
+    return save_weights(SCNet(SCNetConfig.preset(preset)), folder / f"random-{preset}.safetensors")
+
+
+def run_method(method: str, database: Path, weights: str | None) -> dict:
+    """One timed run in this process (called in a subprocess by ``measure``)."""
+    start = time.perf_counter()
+    if method == "colmap":
+        pycolmap.geometric_verification(database)
+        pairs = None
+    else:
+        report = verify_database(
+            database,
+            VerifyOptions(weights=Path(weights), device="cpu", backup=False, progress=False),
+        )
+        pairs = report.pairs_verified + report.pairs_rejected
+    return {
+        "seconds": time.perf_counter() - start,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "pairs": pairs,
+    }
+
+
+def measure(method: str, source: Path, work: Path, weights: Path | None) -> dict:
+    target = work / f"{method}-{source.name}"
+    for stale in work.glob(f"{target.name}*"):
+        stale.unlink()
+    copy_database(source, target)
+    args = [
+        sys.executable,
+        __file__,
+        "--case",
+        json.dumps([method, str(target), weights and str(weights)]),
+    ]
+    result = subprocess.run(args, capture_output=True, text=True, check=True)
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@click.command()
+@click.option("--pairs", default=1000, show_default=True, help="pairs for the speed comparison")
+@click.option(
+    "--memory-pairs",
+    default="1000,10000",
+    show_default=True,
+    help="database sizes for the memory check (small preset)",
+)
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=Path("outputs/bench_verify"),
+    show_default=True,
+)
+@click.option("--case", hidden=True)
+def main(pairs: int, memory_pairs: str, out: Path, case: str | None) -> None:
+    if case:
+        method, database, weights = json.loads(case)
+        print(json.dumps(run_method(method, Path(database), weights)))
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    source = make_database(out / f"raw-{pairs}.db", pairs)
+    lines = [
+        f"CPU, {torch.get_num_threads()} threads; {pairs} pairs of a synthetic scene "
+        "(400 points, 30 % outlier matches)",
+        "",
+        "| method | seconds | pairs/s | ratio to COLMAP | peak RSS MB |",
+        "|---|---|---|---|---|",
+    ]
+    colmap = measure("colmap", source, out, None)
+    colmap_rate = pairs / colmap["seconds"]
+    lines.append(
+        f"| pycolmap geometric_verification | {colmap['seconds']:.1f} | "
+        f"{colmap_rate:.1f} | 1.00 | {colmap['peak_rss_mb']:.0f} |"
+    )
+    for preset in ("small", "paper"):
+        result = measure("scnet", source, out, preset_weights(preset, out))
+        rate = result["pairs"] / result["seconds"]
+        lines.append(
+            f"| scnet-sfm verify ({preset}) | {result['seconds']:.1f} | {rate:.1f} | "
+            f"{rate / colmap_rate:.2f} | {result['peak_rss_mb']:.0f} |"
+        )
+        click.echo(lines[-1], err=True)
+    lines += [
+        "",
+        "| pairs in database | scnet-sfm verify (small) peak RSS MB | seconds |",
+        "|---|---|---|",
+    ]
+    for size in (int(s) for s in memory_pairs.split(",")):
+        database = make_database(out / f"raw-{size}.db", size, points=200)
+        result = measure("scnet", database, out, preset_weights("small", out))
+        lines.append(f"| {size} | {result['peak_rss_mb']:.0f} | {result['seconds']:.0f} |")
+        click.echo(lines[-1], err=True)
+    table = "\n".join(lines)
+    (out / "table.md").write_text(table + "\n")
+    click.echo(table)
+
+
+if __name__ == "__main__":
+    main()
