@@ -128,16 +128,7 @@ def tiny_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
         )
         data += labelled_pairs(scene)
     torch.manual_seed(0)
-    config = SCNetConfig(
-        num_layers=2,
-        grid_size=8,
-        channels=32,
-        num_heads=4,
-        num_patches=4,
-        encoder_depths=(1, 1),
-        bottleneck_depth=1,
-    )
-    model = SCNet(config).train()
+    model = SCNet(SCNetConfig.preset("tiny")).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     rng = np.random.default_rng(0)
     loss_config = LossConfig(regression_start_step=10**9)  # labels only: no true E needed

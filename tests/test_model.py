@@ -10,15 +10,7 @@ from scnet_sfm.model import SCNet, SCNetConfig, weighted_eight_point
 from scnet_sfm.model.loss import LossConfig, scnet_loss
 from scnet_sfm.model.weights import WeightsError, load_weights, save_weights
 
-TINY = SCNetConfig(
-    num_layers=2,
-    grid_size=8,
-    channels=32,
-    num_heads=4,
-    num_patches=4,
-    encoder_depths=(1, 1),
-    bottleneck_depth=1,
-)
+TINY = SCNetConfig.preset("tiny")
 
 
 def make_model(config=TINY, seed=0):
@@ -182,7 +174,7 @@ def test_config_rejects_unknown_keys_and_bad_values():
     assert SCNetConfig.from_dict({"encoder_depths": [1, 1]}).encoder_depths == (1, 1)
 
 
-@pytest.mark.parametrize("name", ["paper", "small"])
+@pytest.mark.parametrize("name", ["paper", "small", "tiny"])
 def test_yaml_presets_match_code_presets(name):
     from pathlib import Path
 

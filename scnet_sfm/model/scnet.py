@@ -96,7 +96,8 @@ class SCNetConfig:
 
     @classmethod
     def preset(cls, name: str) -> SCNetConfig:
-        """``paper``: the published setting; ``small``: a CPU-friendly model."""
+        """``paper``: the published setting; ``small``: a CPU-friendly model; ``tiny``: the
+        smallest sensible network, for tests and quick experiments."""
         if name not in PRESETS:
             raise ConfigError(f"unknown model preset {name!r}; choose from {sorted(PRESETS)}")
         return PRESETS[name]
@@ -113,6 +114,15 @@ PRESETS = {
         encoder_depths=(1, 1),
         bottleneck_depth=1,
         window_size=4,
+    ),
+    "tiny": SCNetConfig(
+        num_layers=2,
+        grid_size=8,
+        channels=32,
+        num_heads=4,
+        num_patches=4,
+        encoder_depths=(1, 1),
+        bottleneck_depth=1,
     ),
 }
 
