@@ -46,6 +46,8 @@ def _convert(hint: Any, value: Any, name: str) -> Any:
         if value is None:
             return None
         return _convert(options[0], value, name) if len(options) == 1 else value
+    if hint is Path and isinstance(value, str):
+        return Path(value).expanduser()
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if hint in (int, float, str, bool) and not isinstance(value, hint):

@@ -29,6 +29,7 @@ import torch
 
 from . import colmap_io
 from .colmap_io import ColmapDatabase, DatabaseError, ImagePair
+from .config import from_mapping
 from .geometry import (
     GeometryOptions,
     consistent_matches,
@@ -77,6 +78,11 @@ class VerifyOptions:
     backup: bool = True
     output: Path | None = None
     progress: bool = True
+
+    @classmethod
+    def from_dict(cls, values: dict) -> VerifyOptions:
+        """From a mapping such as ``configs/verify/*.yaml``; unknown keys are rejected."""
+        return from_mapping(cls, values)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

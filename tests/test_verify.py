@@ -287,3 +287,22 @@ def test_kill_during_run_leaves_consistent_database_and_rerun_completes(
     assert report.pairs_skipped >= 3
     assert report.pairs_skipped + report.pairs_verified + report.pairs_rejected == 45
     assert len(written_inliers(path)) == report.pairs_skipped + report.pairs_verified
+
+
+@pytest.mark.parametrize("name", ["hybrid", "threshold"])
+def test_verify_yaml_presets_load(name):
+    from scnet_sfm.config import load_yaml
+
+    path = Path(__file__).parents[1] / "configs" / "verify" / f"{name}.yaml"
+    options = VerifyOptions.from_dict(load_yaml(path))
+    assert options.mode == name
+    assert options.geometry.min_num_inliers == 15
+
+
+def test_verify_options_reject_unknown_keys():
+    from scnet_sfm.config import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown VerifyOptions key"):
+        VerifyOptions.from_dict({"moed": "hybrid"})
+    with pytest.raises(ConfigError, match="unknown GeometryOptions key"):
+        VerifyOptions.from_dict({"geometry": {"max_error": 3}})
