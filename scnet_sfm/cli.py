@@ -11,10 +11,19 @@ import click
 from . import __version__
 from .colmap_io import DatabaseError
 from .config import ConfigError
+from .mapping import MappingError
 from .model.weights import WeightsError
+from .viz import VizError
 
 # ValueError covers invalid option values (VerifyOptions, GeometryOptions) raised in the library.
-USER_ERRORS: tuple[type[Exception], ...] = (ConfigError, WeightsError, DatabaseError, ValueError)
+USER_ERRORS: tuple[type[Exception], ...] = (
+    ConfigError,
+    WeightsError,
+    DatabaseError,
+    MappingError,
+    VizError,
+    ValueError,
+)
 
 
 def user_errors(command):
@@ -83,6 +92,16 @@ def model_info(preset: str, weights: str | None) -> None:
 @click.option("--output", type=click.Path(path_type=Path), help="write into a new copy instead")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 @click.option("--quiet", is_flag=True, help="no progress bar")
+@click.option(
+    "--images",
+    type=click.Path(path_type=Path),
+    help="image folder, for the pictures in the rerun recording",
+)
+@click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
+@click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
+@click.option(
+    "--rerun-pairs", default=100, show_default=True, help="most pairs logged (a fixed sample)"
+)
 @user_errors
 def verify(
     database: Path,
@@ -100,10 +119,15 @@ def verify(
     output,
     as_json,
     quiet,
+    images,
+    rerun,
+    spawn,
+    rerun_pairs,
 ) -> None:
     """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries."""
     from .geometry import GeometryOptions
     from .verify import VerifyOptions, verify_database
+    from .viz import pair_logger, recording
 
     options = VerifyOptions(
         weights=weights,
@@ -119,8 +143,268 @@ def verify(
         output=output,
         progress=not quiet and not as_json,
     )
-    report = verify_database(database, options)
+    with (
+        recording(rerun, spawn=spawn, name="scnet-sfm verify") as opened,
+        pair_logger(opened, database, images, max_pairs=rerun_pairs) as on_pair,
+    ):
+        report = verify_database(database, options, on_pair=on_pair)
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+@main.command()
+@click.argument("verified", type=click.Path(path_type=Path))
+@click.option(
+    "--raw",
+    type=click.Path(path_type=Path),
+    help="database with the raw matches (default: VERIFIED, which keeps them)",
+)
+@click.option(
+    "--gt",
+    "gt_path",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="ground truth: a COLMAP sparse model folder or a gt.json",
+)
+@click.option("--model", type=click.Path(path_type=Path), help="also score this sparse model")
+@click.option("--plots", type=click.Path(path_type=Path), help="write plots into this folder")
+@click.option(
+    "--weights",
+    type=click.Path(path_type=Path),
+    help="also sweep SC-Net's logit threshold on the raw matches (F-score curve)",
+)
+@click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
+)
+@click.option(
+    "--label-threshold", default=4.0, show_default=True, help="GT-inlier Sampson distance, px"
+)
+@click.option(
+    "--min-overlap", default=15, show_default=True, help="shared points / GT inliers to overlap"
+)
+@click.option(
+    "--predictions", type=click.Path(path_type=Path), help="per-pair cache (default: beside DB)"
+)
+@click.option("--json", "as_json", is_flag=True, help="print the results as JSON")
+@user_errors
+def evaluate(
+    verified: Path,
+    raw,
+    gt_path,
+    model,
+    plots,
+    weights,
+    device,
+    label_threshold,
+    min_overlap,
+    predictions,
+    as_json,
+) -> None:
+    """Score the two-view geometries of a VERIFIED database (and a model) against ground truth."""
+    from .evaluate import EvaluateOptions
+    from .evaluate import evaluate as run_evaluation
+
+    evaluation = run_evaluation(
+        verified,
+        gt_path,
+        raw_path=raw,
+        model_path=model,
+        plots_dir=plots,
+        weights=weights,
+        device=device,
+        options=EvaluateOptions(label_threshold_px=label_threshold, min_overlap=min_overlap),
+        predictions_path=predictions,
+    )
+    click.echo(json.dumps(evaluation.to_dict(), indent=2) if as_json else evaluation.summary())
+
+
+_MAPPER_CHOICE = click.Choice(["incremental", "global"])
+_DEVICE_CHOICE = click.Choice(["auto", "cpu", "cuda"])
+
+
+@main.command()
+@click.argument("database", type=click.Path(path_type=Path))
+@click.argument("images", type=click.Path(path_type=Path))
+@click.argument("output", type=click.Path(path_type=Path))
+@click.option(
+    "--mapper",
+    type=_MAPPER_CHOICE,
+    default="incremental",
+    show_default=True,
+    help="pycolmap's incremental mapper, or its global mapper (GLOMAP)",
+)
+@click.option(
+    "--multiple-models/--single-model",
+    default=True,
+    show_default=True,
+    help="map left-over images into further models",
+)
+@click.option(
+    "--refine-intrinsics/--fix-intrinsics",
+    default=True,
+    show_default=True,
+    help="refine focal length and distortion (fix them for known intrinsics)",
+)
+@click.option("--num-threads", default=-1, show_default=True, help="CPU threads (-1: all)")
+@click.option("--seed", default=0, show_default=True, help="random seed (-1: from the clock)")
+@click.option("--overwrite", is_flag=True, help="map again, replacing OUTPUT's numbered models")
+@click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
+@click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
+@click.option("--quiet", is_flag=True, help="no progress")
+@user_errors
+def reconstruct(
+    database: Path,
+    images: Path,
+    output: Path,
+    mapper,
+    multiple_models,
+    refine_intrinsics,
+    num_threads,
+    seed,
+    overwrite,
+    rerun,
+    spawn,
+    as_json,
+    quiet,
+) -> None:
+    """Map a verified COLMAP DATABASE of IMAGES into sparse models OUTPUT/0, OUTPUT/1, ..."""
+    from .mapping import ReconstructOptions
+    from .mapping import reconstruct as run_reconstruct
+    from .viz import recording
+
+    options = ReconstructOptions(
+        mapper=mapper,
+        multiple_models=multiple_models,
+        refine_intrinsics=refine_intrinsics,
+        num_threads=num_threads,
+        random_seed=seed,
+        overwrite=overwrite,
+        progress=not quiet and not as_json,
+    )
+    with recording(rerun, spawn=spawn, name="scnet-sfm reconstruct") as opened:
+        report = run_reconstruct(database, images, output, options, opened)
+    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+@main.command("run")
+@click.argument("images", type=click.Path(path_type=Path))
+@click.argument("workspace", type=click.Path(path_type=Path))
+@click.option(
+    "--config",
+    type=click.Path(path_type=Path),
+    help="a preset (configs/run/*.yaml); flags override it",
+)
+@click.option("--camera-model", help="COLMAP camera model  [default: SIMPLE_RADIAL]")
+@click.option("--single-camera/--no-single-camera", default=None, help="one camera for all images")
+@click.option("--camera-params", help='known intrinsics, e.g. "1500,960,540,0" (f,cx,cy,k)')
+@click.option("--max-image-size", type=int, help="longest image side  [default: 3200]")
+@click.option("--max-num-features", type=int, help="SIFT features per image  [default: 8192]")
+@click.option(
+    "--matcher",
+    type=click.Choice(["exhaustive", "sequential"]),
+    help="pairs to match  [default: exhaustive]",
+)
+@click.option(
+    "--mutual-nn/--ratio-test",
+    default=None,
+    help="mutual nearest neighbours without the ratio test (SC-Net prunes)  [default: ratio]",
+)
+@click.option("--max-ratio", type=float, help="ratio test threshold  [default: 0.8]")
+@click.option("--max-num-matches", type=int, help="matches per pair  [default: 32768]")
+@click.option("--overlap", type=int, help="sequential: following images matched  [default: 10]")
+@click.option(
+    "--quadratic-overlap/--no-quadratic-overlap",
+    default=None,
+    help="sequential: also images 2, 4, 8, ... ahead  [default: on]",
+)
+@click.option(
+    "--weights", type=click.Path(path_type=Path), help="SC-Net weights  [default: shipped]"
+)
+@click.option("--batch-size", type=int, help="pairs per forward pass  [default: 16]")
+@click.option(
+    "--mode", type=click.Choice(["hybrid", "threshold"]), help="inlier rule  [default: hybrid]"
+)
+@click.option("--logit-threshold", type=float, help="inlier cut, threshold mode  [default: 0]")
+@click.option("--prune-threshold", type=float, help="keep cut, hybrid mode  [default: -2]")
+@click.option("--min-inliers", type=int, help="fewer inliers: no geometry  [default: 15]")
+@click.option("--max-error", type=float, help="RANSAC threshold in pixels  [default: 4]")
+@click.option("--mapper", type=_MAPPER_CHOICE, help="mapper  [default: incremental]")
+@click.option(
+    "--multiple-models/--single-model", default=None, help="further models  [default: on]"
+)
+@click.option(
+    "--refine-intrinsics/--fix-intrinsics",
+    default=None,
+    help="refine focal length and distortion  [default: refine]",
+)
+@click.option("--seed", type=int, help="mapper random seed (-1: clock)  [default: 0]")
+@click.option(
+    "--device",
+    type=_DEVICE_CHOICE,
+    help="extraction, matching and SC-Net; auto: CUDA where each library has it  [default: auto]",
+)
+@click.option(
+    "--num-threads", type=int, help="CPU threads of extraction, matching, mapping  [default: -1]"
+)
+@click.option("--overwrite", is_flag=True, help="verify every pair again and map again")
+@click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
+@click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
+@click.option(
+    "--rerun-pairs", default=100, show_default=True, help="most pairs logged (a fixed sample)"
+)
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
+@click.option("--quiet", is_flag=True, help="no progress")
+@user_errors
+def run_command(images: Path, workspace: Path, config, rerun, spawn, rerun_pairs, **flags) -> None:
+    """Extract, match, verify with SC-Net and map the IMAGES folder inside WORKSPACE.
+
+    Every stage resumes: a re-run skips the work already done.
+    """
+    from .mapping import load_run_options, run
+    from .viz import recording
+
+    as_json, quiet, overwrite = flags.pop("as_json"), flags.pop("quiet"), flags.pop("overwrite")
+    device, num_threads = flags.pop("device"), flags.pop("num_threads")
+    overrides = {_RUN_FLAG_KEYS[name]: value for name, value in flags.items()}
+    for section in ("extraction", "matching", "verify"):
+        overrides[f"{section}.device"] = device
+    for section in ("extraction", "matching", "reconstruct"):
+        overrides[f"{section}.num_threads"] = num_threads
+    if overwrite:
+        overrides.update({"verify.overwrite": True, "reconstruct.overwrite": True})
+    if quiet or as_json:
+        overrides["progress"] = False
+    options = load_run_options(config, overrides)
+    with recording(rerun, spawn=spawn, name="scnet-sfm run") as opened:
+        report = run(images, workspace, options, opened, rerun_pairs=rerun_pairs)
+    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+# `run` flag -> RunOptions key (section.field); unset flags (None) keep the preset's value.
+_RUN_FLAG_KEYS = {
+    "camera_model": "extraction.camera_model",
+    "single_camera": "extraction.single_camera",
+    "camera_params": "extraction.camera_params",
+    "max_image_size": "extraction.max_image_size",
+    "max_num_features": "extraction.max_num_features",
+    "matcher": "matching.method",
+    "mutual_nn": "matching.mutual_nn",
+    "max_ratio": "matching.max_ratio",
+    "max_num_matches": "matching.max_num_matches",
+    "overlap": "matching.overlap",
+    "quadratic_overlap": "matching.quadratic_overlap",
+    "weights": "verify.weights",
+    "batch_size": "verify.batch_size",
+    "mode": "verify.mode",
+    "logit_threshold": "verify.logit_threshold",
+    "prune_threshold": "verify.prune_threshold",
+    "min_inliers": "verify.geometry.min_num_inliers",
+    "max_error": "verify.geometry.max_error_px",
+    "mapper": "reconstruct.mapper",
+    "multiple_models": "reconstruct.multiple_models",
+    "refine_intrinsics": "reconstruct.refine_intrinsics",
+    "seed": "reconstruct.random_seed",
+}
 
 
 if __name__ == "__main__":

@@ -638,6 +638,10 @@ class DatabaseReader:
         points = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:, :2]
         return points.astype(np.float64)
 
+    def num_keypoints(self) -> dict[int, int]:
+        """Keypoint count by image id, for images with a keypoints row."""
+        return dict(self._connection.execute("SELECT image_id, rows FROM keypoints"))
+
     def matches(self) -> dict[int, np.ndarray]:
         """Raw matches by pair id, (M, 2) uint32 in stored order, for pairs with matches."""
         rows = self._connection.execute("SELECT pair_id, rows, data FROM matches WHERE rows > 0")
@@ -651,6 +655,48 @@ class DatabaseReader:
         )
         return {pair_id: _uint32_pairs(data, count) for pair_id, count, data in rows}
 
+    def attempted_pair_ids(self) -> set[int]:
+        """Ids of the pairs with a matches row, empty ones included: COLMAP's matchers write an
+        empty row for every pair they tried, so this is the set of pairs already matched."""
+        return {pair_id for (pair_id,) in self._connection.execute("SELECT pair_id FROM matches")}
+
+    def num_matched_pairs(self, min_matches: int = 1) -> int:
+        """Pairs with at least ``min_matches`` raw matches."""
+        query = "SELECT COUNT(*) FROM matches WHERE rows >= ?"
+        return self._connection.execute(query, (max(min_matches, 1),)).fetchone()[0]
+
+    def num_verified_pairs(self) -> int:
+        """Pairs whose two-view geometry has at least one inlier (what mappers can use)."""
+        query = "SELECT COUNT(*) FROM two_view_geometries WHERE rows > 0"
+        return self._connection.execute(query).fetchone()[0]
+
 
 def _uint32_pairs(data: bytes, rows: int) -> np.ndarray:
     return np.frombuffer(data, dtype=np.uint32).reshape(rows, 2).copy()
+
+
+PairingOptions = pycolmap.ExhaustivePairingOptions | pycolmap.SequentialPairingOptions
+_PAIR_GENERATORS = {
+    pycolmap.ExhaustivePairingOptions: pycolmap.ExhaustivePairGenerator,
+    pycolmap.SequentialPairingOptions: pycolmap.SequentialPairGenerator,
+}
+
+
+def planned_pair_ids(path: str | os.PathLike[str], pairing: PairingOptions) -> set[int]:
+    """Ids of the pairs that pycolmap's matcher would match under ``pairing``.
+
+    Asks pycolmap's own pair generator rather than re-deriving its rules (sequential pairing
+    depends on name order, overlap, quadratic overlap and rigs), so a resume check compares
+    against exactly the pairs ``match_exhaustive`` / ``match_sequential`` would write.
+    pycolmap opens the database, which writes its header: call it only on a database that the
+    caller is about to match into anyway.
+    """
+    path = Path(path)
+    _check_is_sqlite_file(path)
+    generator_type = _PAIR_GENERATORS[type(pairing)]
+    try:
+        with pycolmap.Database.open(path) as database:
+            pairs = generator_type(pairing, database).all_pairs()
+    except RuntimeError as error:
+        raise DatabaseError(f"pycolmap cannot open {path}: {error}") from error
+    return {pycolmap.image_pair_to_pair_id(image_id1, image_id2) for image_id1, image_id2 in pairs}

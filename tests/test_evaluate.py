@@ -1,0 +1,423 @@
+"""Evaluation: metrics on cases with known answers, ground-truth loading, the evaluate command."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from scnet_sfm import colmap_io
+from scnet_sfm import evaluate as ev
+from scnet_sfm.cli import main
+from scnet_sfm.colmap_io import ColmapDatabase
+from scnet_sfm.geometry_math import rotation_from_axis_angle
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A synthetic database with COLMAP's own (true) geometries and its ground truth in both
+    formats. Pinhole cameras without noise, so that gt.json describes them exactly."""
+    root = tmp_path_factory.mktemp("scene")
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 2
+    options.num_cameras_per_rig = 1
+    options.num_frames_per_rig = 3
+    options.num_points3D = 200
+    options.inlier_match_ratio = 0.7
+    options.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    options.camera_params = [1280.0, 1280.0, 512.0, 384.0]
+    options.camera_has_prior_focal_length = True
+    with pycolmap.Database.open(root / "db.db") as database:
+        reconstruction = pycolmap.synthesize_dataset(options, database)
+    (root / "model").mkdir()
+    reconstruction.write(root / "model")
+    (root / "text").mkdir()
+    reconstruction.write_text(root / "text")
+    write_gt_json(reconstruction, root / "gt.json")
+    return {
+        "db": root / "db.db",
+        "model": root / "model",
+        "text": root / "text",
+        "json": root / "gt.json",
+    }
+
+
+def write_gt_json(reconstruction: pycolmap.Reconstruction, path: Path, tilt: dict | None = None):
+    """gt.json of a reconstruction; ``tilt`` maps image names to an extra rotation (degrees,
+    about the camera's x axis, centre kept)."""
+    entries = {}
+    for image in reconstruction.images.values():
+        pose = image.cam_from_world()
+        delta = rotation_from_axis_angle(np.radians([(tilt or {}).get(image.name, 0.0), 0, 0]))
+        camera = reconstruction.cameras[image.camera_id]
+        fx, fy, cx, cy = camera.params
+        entries[image.name] = {
+            "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+            "R": (delta @ pose.rotation.matrix()).tolist(),
+            "t": (delta @ pose.translation).tolist(),
+            "width": camera.width,
+            "height": camera.height,
+        }
+    path.write_text(json.dumps(entries))
+    return path
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained tiny SC-Net: these tests check the plumbing of logits, not their quality."""
+    import torch
+
+    from scnet_sfm.model import SCNet, SCNetConfig
+    from scnet_sfm.model.weights import save_weights
+
+    torch.manual_seed(0)
+    config = SCNetConfig(
+        num_layers=1,
+        grid_size=8,
+        channels=16,
+        num_heads=2,
+        num_patches=4,
+        encoder_depths=(1, 1),
+        bottleneck_depth=1,
+    )
+    path = tmp_path_factory.mktemp("weights") / "random.safetensors"
+    return save_weights(SCNet(config).eval(), path)
+
+
+@pytest.fixture
+def db_copy(scene, tmp_path) -> Path:
+    path = tmp_path / "copy.db"
+    colmap_io.copy_database(scene["db"], path)
+    return path
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def test_auc_of_perfect_poses_is_100():
+    assert ev.pose_auc([0.0] * 10, [5, 10, 20]) == pytest.approx([100, 100, 100])
+
+
+def test_auc_known_values():
+    # Recall rises linearly from 0 at 0 deg to 1 at 5 deg, then stays: area 2.5 + 5 over 10.
+    assert ev.pose_auc([5.0], [10.0]) == pytest.approx([75.0])
+    # Failures (infinite errors) count in the denominator.
+    assert ev.pose_auc([0.0, math.inf], [5.0]) == pytest.approx([50.0])
+    assert ev.pose_auc([], [5.0]) == [0.0]
+
+
+def test_map_is_oanets_mean_over_5_degree_bins():
+    errors = [1.0, 7.0, 12.0, math.inf]
+    # mAP@5: fraction < 5; mAP@20: mean of the fractions < 5, 10, 15, 20.
+    assert ev.mean_average_precision(errors, [5, 20]) == pytest.approx([25.0, 56.25])
+
+
+def test_relative_pose_errors_known_rotation_and_translation():
+    rotation = rotation_from_axis_angle(np.radians([0.0, 3.0, 0.0]))
+    translation = np.array([1.0, 0.0, 0.0])
+    r_err, t_err = ev.relative_pose_errors(rotation, -translation, np.eye(3), translation)
+    assert r_err == pytest.approx(3.0)
+    assert t_err == pytest.approx(0.0, abs=1e-6)  # direction sign is ignored
+    _, t_err = ev.relative_pose_errors(np.eye(3), [0, 0, 2.0], np.eye(3), translation)
+    assert t_err == pytest.approx(90.0)
+
+
+def test_pair_scores_f_score_and_bad_pairs():
+    good = ev.PairPrediction("a", "b", 100, 50, True, 50, 50, 0.0, 0.0)
+    bad = ev.PairPrediction("a", "c", 100, 0, False, 40, 4, 30.0, 10.0)
+    rejected = ev.PairPrediction("b", "c", 100, 40, True, 0, 0)
+    scores = ev.score_pairs([good, bad, rejected], ev.EvaluateOptions())
+    assert (scores.pairs, scores.overlap_pairs, scores.verified_pairs) == (3, 2, 2)
+    assert scores.bad_pairs == 1  # non-overlapping pairs still count when verified
+    assert scores.f_score == pytest.approx(0.5)  # 1 for the good pair, 0 for the rejected one
+    assert scores.auc[5.0] == pytest.approx(50.0)
+    assert math.isinf(rejected.pose_error)
+
+
+def test_sweep_with_perfect_logits():
+    labels = np.array([True, True, False, False])
+    truth = ev.PairTruth("a", "b", np.zeros((4, 2), np.uint32), labels, overlap=True)
+    sweep = ev.sweep_logit_threshold({1: truth}, {1: np.array([3.0, 1.0, -1.0, -3.0])}, [0.0, 2.0])
+    assert sweep.f_score == pytest.approx((1.0, 2 / 3))
+    assert sweep.precision == pytest.approx((1.0, 1.0))
+
+
+# --------------------------------------------------------------------------- alignment
+
+
+def test_sim3_alignment_recovers_a_known_transform(scene):
+    gt = ev.load_ground_truth(scene["model"])
+    moved = pycolmap.Reconstruction(scene["model"])
+    rotation = pycolmap.Rotation3d(np.array([0.3, -0.2, 0.5]))
+    moved_from_gt = pycolmap.Sim3d(2.5, rotation, np.array([1.0, -2.0, 0.5]))
+    moved.transform(moved_from_gt)
+    gt_from_moved, names = ev.align_to_ground_truth(moved, gt)
+    assert len(names) == 6
+    assert gt_from_moved.scale == pytest.approx(1 / 2.5)
+    np.testing.assert_allclose(gt_from_moved.matrix(), moved_from_gt.inverse().matrix(), atol=1e-9)
+    scores = ev.evaluate_reconstruction(moved, gt)
+    assert scores.registered_images == scores.aligned_images == 6
+    assert scores.centre_error_max < 1e-9
+    assert scores.rotation_error_max < 1e-6
+    assert scores.mean_track_length > 2
+
+
+def test_reconstruction_with_fewer_than_three_images_has_infinite_errors(scene):
+    gt = ev.load_ground_truth(scene["model"])
+    partial = pycolmap.Reconstruction(scene["model"])
+    for frame_id in list(partial.reg_frame_ids())[2:]:
+        partial.deregister_frame(frame_id)
+    scores = ev.evaluate_reconstruction(partial, gt)
+    assert scores.registered_images == 2
+    assert math.isinf(scores.centre_error_median)
+
+
+# --------------------------------------------------------------------------- ground truth
+
+
+@pytest.mark.parametrize("form", ["model", "text", "json"])
+def test_ground_truth_formats_agree(scene, form):
+    gt = ev.load_ground_truth(scene[form])
+    reference = pycolmap.Reconstruction(scene["model"])
+    assert len(gt.views) == 6
+    for image in reference.images.values():
+        view = gt.views[image.name]
+        np.testing.assert_allclose(view.camera.params, [1280, 1280, 512, 384])
+        np.testing.assert_allclose(
+            view.cam_from_world.matrix(), image.cam_from_world().matrix(), atol=1e-9
+        )
+    assert (gt.views[image.name].point3D_ids is None) == (form == "json")
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("not json", "cannot read"),
+        ("[]", "must map image names"),
+        ('{"a.jpg": {"K": [[1, 0, 0]], "R": [], "t": [0, 0, 0]}}', "needs K"),
+        (
+            '{"a.jpg": {"K": [[1,0,0],[0,1,0],[0,0,1]], "R": [[2,0,0],[0,1,0],[0,0,1]], '
+            '"t": [0,0,0], "width": 10, "height": 10}}',
+            "not a rotation",
+        ),
+    ],
+)
+def test_bad_gt_json_is_one_clear_error(tmp_path, content, message):
+    path = tmp_path / "gt.json"
+    path.write_text(content)
+    with pytest.raises(ev.EvaluationError, match=message):
+        ev.load_ground_truth(path)
+
+
+def test_folder_without_model_is_an_error(tmp_path):
+    with pytest.raises(ev.EvaluationError, match="not a COLMAP sparse model"):
+        ev.load_ground_truth(tmp_path)
+    with pytest.raises(ev.EvaluationError, match="not found"):
+        ev.load_ground_truth(tmp_path / "missing")
+
+
+# --------------------------------------------------------------------------- evaluate_database
+
+
+@pytest.mark.parametrize("form", ["model", "json"])
+def test_colmaps_own_geometries_score_perfectly(scene, tmp_path, form):
+    gt = ev.load_ground_truth(scene[form])
+    evaluation = ev.evaluate_database(
+        scene["db"], gt, predictions_path=tmp_path / "predictions.json"
+    )
+    s = evaluation.pairs
+    assert s.pairs == s.overlap_pairs == s.verified_pairs == 15
+    assert s.auc == pytest.approx({5.0: 100.0, 10.0: 100.0, 20.0: 100.0}, abs=0.01)
+    assert s.map == pytest.approx({5.0: 100.0, 20.0: 100.0})
+    assert s.precision == 1.0
+    assert s.bad_pairs == 0
+    # Random outliers that happen to lie within 4 px of their epipolar line are GT inliers by
+    # definition, so recall stays just below 1.
+    assert s.recall > 0.99
+
+
+def test_known_rotation_error_end_to_end(scene, tmp_path):
+    reconstruction = pycolmap.Reconstruction(scene["model"])
+    tilted = next(iter(reconstruction.images.values())).name
+    gt = ev.load_ground_truth(write_gt_json(reconstruction, tmp_path / "gt.json", {tilted: 3.0}))
+    evaluation = ev.evaluate_database(scene["db"], gt, predictions_path=tmp_path / "p.json")
+    for pair in evaluation.predictions:
+        expected = 3.0 if tilted in (pair.image1, pair.image2) else 0.0
+        assert pair.rotation_error == pytest.approx(expected, abs=1e-3)
+
+
+def test_rejected_and_wrong_pairs(scene, db_copy, tmp_path):
+    gt = ev.load_ground_truth(scene["model"])
+    with ColmapDatabase(db_copy) as db:
+        pairs = db.raw_pairs()
+        wrong, rejected = pairs[0], pairs[1]
+        true = {tuple(m) for m in db.geometry(wrong.image_id1, wrong.image_id2).inlier_matches}
+        outliers = np.array([m for m in wrong.matches.tolist() if tuple(m) not in true])
+        geometry = pycolmap.TwoViewGeometry()
+        geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+        geometry.F = np.eye(3)
+        geometry.inlier_matches = outliers.astype(np.uint32)
+        db.write_geometries(
+            [
+                (wrong.image_id1, wrong.image_id2, geometry),
+                (rejected.image_id1, rejected.image_id2, None),
+            ]
+        )
+    evaluation = ev.evaluate_database(db_copy, gt, raw_path=scene["db"])
+    assert evaluation.predictions_path == Path(f"{db_copy}{ev.PREDICTIONS_SUFFIX}")
+    assert evaluation.pairs.bad_pairs == 1
+    assert evaluation.pairs.verified_pairs == 14
+    by_pair = {(p.image1, p.image2): p for p in evaluation.predictions}
+    names = {i: image.name for i, image in pycolmap.Reconstruction(scene["model"]).images.items()}
+    assert math.isinf(by_pair[names[rejected.image_id1], names[rejected.image_id2]].pose_error)
+    assert evaluation.pairs.auc[5.0] < 100 * 14 / 15
+
+
+def test_scores_come_from_the_cache_until_inputs_change(scene, tmp_path):
+    gt = ev.load_ground_truth(scene["model"])
+    cache = tmp_path / "cache.json"
+    ev.evaluate_database(scene["db"], gt, predictions_path=cache)
+    document = json.loads(cache.read_text())
+    for row in document["pairs"]:
+        row["rotation_error"] = None  # as if every pose had failed
+    cache.write_text(json.dumps(document))
+    assert ev.evaluate_database(scene["db"], gt, predictions_path=cache).pairs.auc[5.0] == 0
+    options = ev.EvaluateOptions(label_threshold_px=2.0)  # new options: predicted again
+    again = ev.evaluate_database(scene["db"], gt, options=options, predictions_path=cache)
+    assert again.pairs.auc[5.0] == pytest.approx(100, abs=0.01)
+
+
+def test_other_keypoints_are_refused(scene, tmp_path):
+    other = tmp_path / "other.db"
+    pycolmap.set_random_seed(1)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_frames_per_rig = 3
+    with pycolmap.Database.open(other) as database:
+        pycolmap.synthesize_dataset(options, database)
+    with pytest.raises(ev.EvaluationError, match="other keypoints"):
+        ev.evaluate_database(other, ev.load_ground_truth(scene["model"]), raw_path=scene["db"])
+
+
+def test_read_only_access_leaves_the_database_byte_identical(scene, tmp_path):
+    path = tmp_path / "db.db"
+    shutil.copyfile(scene["db"], path)
+    before = path.read_bytes()
+    with colmap_io.open_read_only(path) as reader:
+        assert len(reader.matches()) == 15
+        assert len(reader.inlier_matches()) == 15
+        assert reader.cameras()[1].model == pycolmap.CameraModelId.PINHOLE
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["db.db"]
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def test_cli_evaluate_json_with_model_and_plots(scene, tmp_path):
+    args = [
+        "evaluate",
+        str(scene["db"]),
+        "--gt",
+        str(scene["json"]),
+        "--model",
+        str(scene["model"]),
+    ]
+    args += [
+        "--plots",
+        str(tmp_path / "plots"),
+        "--predictions",
+        str(tmp_path / "p.json"),
+        "--json",
+    ]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    output = json.loads(result.output)
+    assert output["pairs"]["auc"]["5.0"] == pytest.approx(100, abs=0.01)
+    assert output["reconstruction"]["registered_images"] == 6
+    assert (tmp_path / "plots" / "pose_error_curves.png").stat().st_size > 0
+
+
+def test_cli_evaluate_errors_are_one_line(scene, tmp_path):
+    result = CliRunner().invoke(main, ["evaluate", str(scene["db"]), "--gt", str(tmp_path)])
+    assert result.exit_code == 1
+    assert result.output.startswith("Error:")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_cli_evaluate_sweeps_logits_with_weights(scene, random_weights, tmp_path):
+    args = [
+        "evaluate",
+        str(scene["db"]),
+        "--gt",
+        str(scene["model"]),
+        "--weights",
+        str(random_weights),
+    ]
+    args += ["--device", "cpu", "--plots", str(tmp_path), "--predictions", str(tmp_path / "p.json")]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "SC-Net logit sweep: best F" in result.output
+    assert (tmp_path / "f_score_vs_threshold.png").is_file()
+
+
+# --------------------------------------------------------------------------- benchmark pipeline
+
+
+@pytest.fixture(scope="module")
+def benchmark():
+    spec = importlib.util.spec_from_file_location(
+        "benchmark_strecha", Path(__file__).parents[1] / "pipelines" / "benchmark_strecha.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_benchmark_methods_write_evaluable_geometries(benchmark, scene, random_weights, tmp_path):
+    options = benchmark.BenchmarkOptions(tmp_path, random_weights, device="cpu")
+    gt = ev.load_ground_truth(scene["model"])
+    logits: dict = {}
+    rows = []
+    for name, verify in benchmark.methods(options, logits).items():
+        path = tmp_path / f"{name}.db"
+        colmap_io.copy_database(scene["db"], path)
+        with ColmapDatabase(path) as db:  # start from no geometry, like a raw database
+            db.write_geometries([(p.image_id1, p.image_id2, None) for p in db.raw_pairs()])
+        verify(path)
+        scores = ev.evaluate_database(path, gt).pairs
+        rows.append(benchmark.MethodResult("synthetic", "raw", name, 1.0, 2.0, scores, None))
+        if name.startswith("magsac") or name == "colmap":
+            assert scores.verified_pairs == 15 and scores.precision > 0.95, name
+    with colmap_io.open_read_only(scene["db"]) as reader:
+        truths = ev.label_pairs(reader, gt, ev.EvaluateOptions())
+    assert set(logits) == set(truths)  # the hybrid run kept every pair's logits
+    assert len(ev.sweep_logit_threshold(truths, logits).f_score) == 41
+    text = benchmark.table(rows, "header")
+    assert text.count("\n| synthetic | raw |") == 5
+
+
+def test_benchmark_without_weights_skips_scnet_with_a_message(benchmark, monkeypatch, capsys):
+    monkeypatch.setattr(benchmark, "default_weights_path", lambda: None)
+    assert benchmark.resolve_weights(None) is None
+    assert "skipping the scnet-sfm verify methods" in capsys.readouterr().err
+    options = benchmark.BenchmarkOptions(Path("unused"), None)
+    assert list(benchmark.methods(options, {})) == ["colmap", "magsac-F", "magsac-E"]
+
+
+def test_benchmark_replaces_the_readme_table(benchmark, tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{benchmark.README_START}\nold\n{benchmark.README_END}\nrest\n")
+    benchmark.replace_readme_table(readme, "| new |")
+    assert readme.read_text() == (
+        f"intro\n{benchmark.README_START}\n| new |\n{benchmark.README_END}\nrest\n"
+    )

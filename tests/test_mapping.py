@@ -1,0 +1,346 @@
+"""`scnet-sfm run` / `reconstruct`: the whole chain on rendered images, stage resume, options."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from click.testing import CliRunner
+
+from scnet_sfm import mapping
+from scnet_sfm.cli import main
+from scnet_sfm.colmap_io import DatabaseError, open_read_only
+from scnet_sfm.config import ConfigError
+from scnet_sfm.mapping import (
+    ExtractionOptions,
+    MappingError,
+    MatchingOptions,
+    ReconstructOptions,
+    RunOptions,
+    extract_features,
+    load_run_options,
+    match_features,
+    reconstruct,
+    run,
+)
+from scnet_sfm.verify import VerifyOptions
+
+NUM_IMAGES = 6
+# The synthetic camera: 640 x 480 SIMPLE_RADIAL without distortion.
+CAMERA_PARAMS = (1500.0, 320.0, 240.0, 0.0)
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "run"
+
+
+@pytest.fixture(autouse=True)
+def _no_rerun_analytics(monkeypatch):
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+
+
+def synthesize_image_set(folder: Path) -> pycolmap.Reconstruction:
+    """Render NUM_IMAGES images of a synthetic scene (pycolmap's synthesizer) into ``folder``.
+
+    Few, spread out points with small patches keep the rendered features apart, so SIFT
+    finds and matches them (dense patches overlap and give almost no matches).
+    """
+    pycolmap.set_random_seed(0)
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 1
+    options.num_cameras_per_rig = 1
+    options.num_frames_per_rig = NUM_IMAGES
+    options.num_points3D = 150
+    options.num_points2D_without_point3D = 0
+    options.camera_width, options.camera_height = 640, 480
+    options.camera_params = list(CAMERA_PARAMS)
+    folder.mkdir(parents=True)
+    # The scene database is only the synthesizer's output: the tests extract their own.
+    with pycolmap.Database.open(folder.parent / "scene.db") as database:
+        truth = pycolmap.synthesize_dataset(options, database)
+    image_options = pycolmap.SyntheticImageOptions()
+    image_options.feature_patch_radius = 8
+    pycolmap.synthesize_images(image_options, truth, folder)
+    return truth
+
+
+@pytest.fixture(scope="module")
+def image_dir(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("scene") / "images"
+    synthesize_image_set(folder)
+    return folder
+
+
+def fast_options(weights: Path, **verify) -> RunOptions:
+    """Options for 2 CPU cores: CPU pycolmap, two threads, loose matching."""
+    return RunOptions(
+        extraction=ExtractionOptions(single_camera=True, device="cpu", num_threads=2),
+        matching=MatchingOptions(mutual_nn=True, device="cpu", num_threads=2),
+        verify=VerifyOptions(weights=weights, device="cpu", **verify),
+        reconstruct=ReconstructOptions(num_threads=2),
+        progress=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def finished_run(image_dir, tiny_weights, tmp_path_factory):
+    """One full `run`, recorded where rerun-sdk is installed: (workspace, report, rrd or None)."""
+    from scnet_sfm import viz
+
+    workspace = tmp_path_factory.mktemp("workspace")
+    rrd = workspace / "run.rrd" if importlib.util.find_spec("rerun") else None
+    with viz.recording(rrd) as opened:
+        report = run(image_dir, workspace, fast_options(tiny_weights), opened, rerun_pairs=4)
+    return workspace, report, rrd
+
+
+def rrd_entities(path: Path) -> dict[str, set[str]]:
+    """Entity path -> component columns (``Archetype:field``), read with rerun's own API."""
+    from rerun.chunk import RrdReader
+
+    found: dict[str, set[str]] = {}
+    for chunk in RrdReader(path).stream():
+        names = chunk.to_record_batch().schema.names
+        found.setdefault(chunk.entity_path, set()).update(n for n in names if ":" in n)
+    return found
+
+
+def rrd_rows(path: Path, entity: str, column: str) -> list:
+    """Every logged value of one component column of one entity."""
+    from rerun.chunk import RrdReader
+
+    rows = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path == entity:
+            batch = chunk.to_record_batch()
+            if column in batch.schema.names:
+                rows.extend(batch.column(column).to_pylist())
+    return rows
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+def test_run_registers_every_image(finished_run):
+    workspace, report, _ = finished_run
+    assert report.extraction.extracted == NUM_IMAGES
+    assert report.matching.matched == NUM_IMAGES * (NUM_IMAGES - 1) // 2
+    assert report.verify.pairs_verified > 0
+    (model,) = report.reconstruct.models
+    assert model.registered_images == NUM_IMAGES
+    assert model.points > 100
+    assert model.mean_reprojection_error < 2.0
+    assert mapping.model_dirs(workspace / mapping.SPARSE_DIR) == [workspace / "sparse" / "0"]
+    assert pycolmap.Reconstruction(workspace / "sparse" / "0").num_reg_images() == NUM_IMAGES
+    assert "6 of 6 images registered" in report.summary()
+
+
+def test_run_recording_holds_pairs_matches_cameras_points(finished_run):
+    _, report, rrd = finished_run
+    if rrd is None:
+        pytest.skip("rerun-sdk needs Python >= 3.11")
+    entities = rrd_entities(rrd)
+    assert "LineStrips2D:strips" in entities["/verify/pair/inliers"]
+    assert "LineStrips2D:strips" in entities["/verify/pair/rejected"]
+    assert "BarChart:values" in entities["/verify/scores/pair"]
+    media_types = rrd_rows(rrd, "/verify/pair/image", "EncodedImage:media_type")
+    assert media_types == [["image/jpeg"]] * 4  # 15 pairs, at most 4 logged: every 4th
+    cameras = [e for e in entities if e.startswith("/reconstruction/0/cameras/")]
+    pinholes = [e for e in cameras if "Pinhole:image_from_camera" in entities[e]]
+    poses = [e for e in cameras if "Transform3D:translation" in entities[e]]
+    assert len(pinholes) == len(poses) == NUM_IMAGES
+    assert all("EncodedImage:blob" in entities[f"{e}/image"] for e in pinholes)
+    points = rrd_rows(rrd, "/reconstruction/0/points", "Points3D:positions")
+    assert sum(len(step) for step in points) == report.reconstruct.models[0].points
+    # Images are compressed: no raw image archetype anywhere.
+    assert not any("Image:buffer" in columns for columns in entities.values())
+
+
+def test_second_run_does_no_extraction_or_matching(
+    finished_run, image_dir, tiny_weights, monkeypatch
+):
+    workspace, first, _ = finished_run
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a finished stage ran again")
+
+    for name in ("extract_features", "match_exhaustive", "match_sequential"):
+        monkeypatch.setattr(pycolmap, name, forbidden)
+    monkeypatch.setattr(mapping, "_MATCH_FUNCTIONS", dict.fromkeys(mapping.MATCHERS, forbidden))
+    monkeypatch.setattr(mapping, "_map", forbidden)
+    report = run(image_dir, workspace, fast_options(tiny_weights))
+    assert report.extraction.extracted == 0
+    assert report.extraction.skipped == NUM_IMAGES
+    assert report.matching.matched == 0
+    assert report.verify.pairs_skipped == report.verify.pairs_total > 0
+    assert report.reconstruct.skipped
+    (kept,), (mapped,) = report.reconstruct.models, first.reconstruct.models
+    assert (kept.path, kept.registered_images, kept.points) == (
+        mapped.path,
+        mapped.registered_images,
+        mapped.points,
+    )
+    assert kept.mean_reprojection_error == pytest.approx(mapped.mean_reprojection_error)
+
+
+def test_run_cli_resumes_and_prints_json(finished_run, image_dir, tiny_weights):
+    workspace, _, _ = finished_run
+    args = ["run", image_dir, workspace, "--weights", tiny_weights, "--device", "cpu", "--json"]
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output)
+    assert summary["extraction"]["extracted"] == 0
+    assert summary["matching"]["matched"] == 0
+    assert summary["reconstruct"]["skipped"]
+    assert summary["reconstruct"]["models"][0]["registered_images"] == NUM_IMAGES
+
+
+def test_reconstruct_cli_global_mapper(finished_run, image_dir, tmp_path):
+    workspace, _, _ = finished_run
+    database = workspace / mapping.DATABASE_NAME
+    args = ["reconstruct", database, image_dir, tmp_path / "global", "--mapper", "global"]
+    result = CliRunner().invoke(main, [str(a) for a in [*args, "--num-threads", 2, "--quiet"]])
+    assert result.exit_code == 0, result.output
+    assert "registered (global" in result.output
+    assert pycolmap.Reconstruction(tmp_path / "global" / "0").num_reg_images() >= 3
+
+
+def test_reconstruct_keeps_existing_models_unless_overwrite(finished_run, image_dir, tmp_path):
+    workspace, _, _ = finished_run
+    output = tmp_path / "sparse"
+    shutil.copytree(workspace / "sparse", output)
+    (output / "notes.txt").write_text("kept")
+    database = workspace / mapping.DATABASE_NAME
+    options = ReconstructOptions(num_threads=2, progress=False)
+    assert reconstruct(database, image_dir, output, options).skipped
+    report = reconstruct(
+        database,
+        image_dir,
+        output,
+        ReconstructOptions(num_threads=2, progress=False, overwrite=True),
+    )
+    assert not report.skipped
+    assert report.models[0].registered_images == NUM_IMAGES
+    assert (output / "notes.txt").read_text() == "kept"  # only numbered models are replaced
+
+
+# --------------------------------------------------------------------------- stages
+
+
+def test_extraction_and_matching_resume_for_added_images(image_dir, tmp_path):
+    names = sorted(p.name for p in image_dir.iterdir())
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in names[:-1]:
+        shutil.copy(image_dir / name, images / name)
+    database = tmp_path / "database.db"
+    known = ExtractionOptions(
+        single_camera=True, camera_params=CAMERA_PARAMS, device="cpu", num_threads=2
+    )
+    matching = MatchingOptions(device="cpu", num_threads=2)
+    assert extract_features(database, images, known, progress=False).extracted == 5
+    assert match_features(database, matching, progress=False).matched == 10
+    shutil.copy(image_dir / names[-1], images / names[-1])
+    report = extract_features(database, images, known, progress=False)
+    assert (report.extracted, report.skipped) == (1, 5)
+    assert match_features(database, matching, progress=False).matched == 5  # the new image's
+    assert match_features(database, matching, progress=False).matched == 0
+    with open_read_only(database) as reader:
+        (camera,) = reader.cameras().values()
+        assert len(reader.images()) == NUM_IMAGES
+        assert reader.num_verified_pairs() == 0  # SC-Net verifies, not pycolmap
+    assert camera.has_prior_focal_length
+    np.testing.assert_allclose(camera.params, CAMERA_PARAMS)
+
+
+def test_sequential_matching_matches_planned_pairs_only(image_dir, tmp_path):
+    database = tmp_path / "database.db"
+    extract_features(database, image_dir, ExtractionOptions(device="cpu"), progress=False)
+    sequential = MatchingOptions(
+        method="sequential", overlap=1, quadratic_overlap=False, device="cpu", num_threads=2
+    )
+    assert match_features(database, sequential, progress=False).matched == NUM_IMAGES - 1
+    assert match_features(database, sequential, progress=False).matched == 0
+    with open_read_only(database) as reader:
+        assert len(reader.attempted_pair_ids()) == NUM_IMAGES - 1
+
+
+def test_reconstruct_refuses_unverified_database_and_missing_images(image_dir, tmp_path):
+    database = tmp_path / "database.db"
+    extract_features(database, image_dir, ExtractionOptions(device="cpu"), progress=False)
+    match_features(database, MatchingOptions(device="cpu", num_threads=2), progress=False)
+    with pytest.raises(DatabaseError, match="no verified pairs"):
+        reconstruct(database, image_dir, tmp_path / "sparse")
+    with pytest.raises(MappingError, match="image folder not found"):
+        reconstruct(database, tmp_path / "missing", tmp_path / "sparse")
+    result = CliRunner().invoke(main, ["reconstruct", str(database), str(image_dir), "out"])
+    assert result.exit_code == 1
+    assert result.output.count("\n") == 1 and "no verified pairs" in result.output
+
+
+def test_run_refuses_empty_image_folder_before_making_a_workspace(tmp_path, tiny_weights):
+    (tmp_path / "images").mkdir()
+    with pytest.raises(MappingError, match="no images"):
+        run(tmp_path / "images", tmp_path / "workspace", fast_options(tiny_weights))
+    assert not (tmp_path / "workspace").exists()
+
+
+# --------------------------------------------------------------------------- options
+
+
+@pytest.mark.parametrize("preset", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.stem)
+def test_presets_load(preset):
+    assert isinstance(load_run_options(preset), RunOptions)
+
+
+def test_flags_override_presets_and_unset_flags_keep_them():
+    options = load_run_options(
+        CONFIGS / "sequential.yaml",
+        {"matching.overlap": 3, "matching.mutual_nn": None, "verify.geometry.min_num_inliers": 30},
+    )
+    assert options.matching.method == "sequential"
+    assert options.matching.overlap == 3
+    assert options.matching.mutual_nn  # the preset's value: the flag was not given
+    assert options.verify.geometry.min_num_inliers == 30
+    assert options.extraction.single_camera
+
+
+def test_matching_options_map_to_pycolmap():
+    loose = MatchingOptions(mutual_nn=True).matching_options()
+    assert loose.sift.max_ratio == 1.0 and loose.sift.cross_check
+    assert loose.skip_geometric_verification
+    assert MatchingOptions().matching_options().sift.max_ratio == pytest.approx(0.8)
+    sequential = MatchingOptions(method="sequential", overlap=4).pairing_options()
+    assert isinstance(sequential, pycolmap.SequentialPairingOptions) and sequential.overlap == 4
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"extraction.camera_model": "PINHOLEX"}, "unknown camera model"),
+        ({"extraction.camera_params": "1,2"}, "takes 4 camera parameters"),
+        ({"extraction.camera_params": "a,b,c,d"}, "must be numbers"),
+        ({"matching.method": "vocabtree"}, "matching method"),
+        ({"matching.max_ratio": 1.5}, "max_ratio"),
+        ({"reconstruct.mapper": "hierarchical"}, "mapper"),
+        ({"verify.dry_run": True}, "do not apply inside run"),
+        ({"matching.colour": 1}, "unknown MatchingOptions key"),
+    ],
+)
+def test_invalid_options_are_config_errors(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        load_run_options(None, overrides)
+
+
+def test_cuda_without_a_cuda_pycolmap_is_a_clear_error(image_dir, tmp_path, monkeypatch):
+    monkeypatch.setattr(pycolmap, "has_cuda", False)
+    with pytest.raises(MappingError, match="built without CUDA"):
+        extract_features(tmp_path / "database.db", image_dir, ExtractionOptions(device="cuda"))
+
+
+def test_camera_params_accept_a_comma_separated_string():
+    options = ExtractionOptions(camera_params="1500, 320,240,0")
+    assert options.camera_params == CAMERA_PARAMS
+    assert options.reader_options().camera_params == "1500.0,320.0,240.0,0.0"
