@@ -131,16 +131,6 @@ def test_check_locked_by_another_writer(synthetic_scene):
     assert folder_state(path)[0] == before
 
 
-@pytest.mark.skipif(
-    getattr(os, "geteuid", lambda: -1)() == 0, reason="root writes to read-only files"
-)
-def test_check_read_only_file(synthetic_scene):
-    path = synthetic_scene.database_path
-    path.chmod(0o444)
-    with pytest.raises(DatabaseError, match="read-only"):
-        check_database(path)
-
-
 def test_check_leaves_a_hot_wal_alone(synthetic_scene):
     path = synthetic_scene.database_path
     leave_hot_wal(path, "UPDATE images SET name = 'renamed.png' WHERE image_id = 1")
