@@ -407,5 +407,44 @@ _RUN_FLAG_KEYS = {
 }
 
 
+@main.group()
+def dataset() -> None:
+    """Make training pairs files (scnet_sfm.data.dataset layout) from other data."""
+
+
+@dataset.command("from-colmap")
+@click.argument("database", type=click.Path(path_type=Path))
+@click.argument("model", type=click.Path(path_type=Path))
+@click.argument("output", type=click.Path(path_type=Path))
+@click.option("--min-matches", default=8, show_default=True, help="fewer raw matches: skip")
+@click.option("--max-pairs", type=int, help="stop after this many pairs (default: all)")
+@click.option("--source", help="the pairs' source attr (default: the database's folder name)")
+@click.option("--overwrite", is_flag=True, help="replace OUTPUT if it exists")
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
+@user_errors
+def dataset_from_colmap(
+    database, model, output, min_matches, max_pairs, source, overwrite, as_json
+) -> None:
+    """Label the matches of DATABASE with the poses of the sparse MODEL (e.g. sparse/0)."""
+    from .data.from_colmap import ExportOptions, export_colmap_pairs
+
+    options = ExportOptions(min_matches, max_pairs, source, overwrite)
+    report = export_colmap_pairs(database, model, output, options)
+    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+@dataset.command("from-oanet")
+@click.argument("src", type=click.Path(path_type=Path))
+@click.argument("output", type=click.Path(path_type=Path))
+@click.option("--overwrite", is_flag=True, help="replace OUTPUT if it exists")
+@user_errors
+def dataset_from_oanet(src, output, overwrite) -> None:
+    """Convert an OANet YFCC/SUN3D dump (e.g. yfcc-sift-2000-train.hdf5) to OUTPUT."""
+    from .data.oanet_hdf5 import convert_oanet
+
+    count = convert_oanet(src, output, overwrite=overwrite)
+    click.echo(f"{count} pairs written to {output}")
+
+
 if __name__ == "__main__":
     main()
