@@ -28,7 +28,10 @@ SIZES = (1000, 2000, 4000)
 BATCHES = (1, 16)
 
 
-def run_case(preset: str, batch: int, n: int, device: str, dtype: str, repeats: int) -> dict:
+def run_case(
+    preset: str, batch: int, n: int, device: str, dtype: str, repeats: int, threads: int
+) -> dict:
+    torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = SCNet(SCNetConfig.preset(preset)).to(device).eval()
     corr = torch.rand(batch, n, 4, device=device) * 2 - 1
@@ -54,6 +57,7 @@ def run_case(preset: str, batch: int, n: int, device: str, dtype: str, repeats: 
 
 
 def flops_per_pair(preset: str, n: int = 2000) -> float:
+    """FLOPs of one forward pass for one pair (torch.utils.flop_counter: matmuls and convs)."""
     model = SCNet(SCNetConfig.preset(preset)).eval()
     counter = FlopCounterMode(display=False)
     with torch.inference_mode(), counter:
@@ -61,13 +65,9 @@ def flops_per_pair(preset: str, n: int = 2000) -> float:
     return counter.get_total_flops()
 
 
-def case_in_subprocess(preset, batch, n, device, dtype, repeats) -> dict:
-    args = [
-        sys.executable,
-        __file__,
-        "--case",
-        json.dumps([preset, batch, n, device, dtype, repeats]),
-    ]
+def case_in_subprocess(preset, batch, n, device, dtype, repeats, threads) -> dict:
+    case = [preset, batch, n, device, dtype, repeats, threads]
+    args = [sys.executable, __file__, "--case", json.dumps(case)]
     result = subprocess.run(args, capture_output=True, text=True, check=True)
     return json.loads(result.stdout.strip().splitlines()[-1])
 
@@ -75,16 +75,19 @@ def case_in_subprocess(preset, batch, n, device, dtype, repeats) -> dict:
 @click.command()
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--repeats", default=3, show_default=True)
+@click.option(
+    "--threads", default=torch.get_num_threads(), show_default=True, help="CPU threads for torch"
+)
 @click.option("--output", type=click.Path(dir_okay=False), help="also write the table here")
 @click.option("--case", hidden=True, help="internal: run one case and print JSON")
-def main(device: str, repeats: int, output: str | None, case: str | None) -> None:
+def main(device: str, repeats: int, threads: int, output: str | None, case: str | None) -> None:
     if case:
         print(json.dumps(run_case(*json.loads(case))))
         return
     dtypes = ["fp32", "bf16"] if device == "cuda" else ["fp32"]
     lines = [
         f"Device: {torch.cuda.get_device_name() if device == 'cuda' else 'CPU'} "
-        f"({torch.get_num_threads()} threads), torch {torch.__version__}",
+        f"({threads} threads), torch {torch.__version__}",
         "",
         "| preset | dtype | FLOPs/pair @2000 | "
         + " | ".join(f"B={b} N={n} ms/pair (MB)" for b in BATCHES for n in SIZES)
@@ -97,7 +100,7 @@ def main(device: str, repeats: int, output: str | None, case: str | None) -> Non
             cells = []
             for batch in BATCHES:
                 for n in SIZES:
-                    r = case_in_subprocess(preset, batch, n, device, dtype, repeats)
+                    r = case_in_subprocess(preset, batch, n, device, dtype, repeats, threads)
                     cells.append(f"{r['ms_per_pair']:.1f} ({r['peak_mb']:.0f})")
                     click.echo(f"{preset} {dtype} B={batch} N={n}: {cells[-1]}", err=True)
             lines.append(f"| {preset} | {dtype} | {gflops:.1f} G | " + " | ".join(cells) + " |")

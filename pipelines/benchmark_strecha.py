@@ -42,7 +42,7 @@ from scnet_sfm import evaluate as ev
 from scnet_sfm.colmap_io import ColmapDatabase
 from scnet_sfm.geometry import GeometryOptions, normalize_keypoints
 from scnet_sfm.model.weights import WeightsError, default_weights_path
-from scnet_sfm.verify import VerifyOptions, verify_database
+from scnet_sfm.verify import VerifyOptions, resolve_device, verify_database
 
 VARIANTS = {"ratio": 0.8, "mnn": 1.0}  # SIFT max_ratio; 1.0 turns the ratio test off
 README_START = "<!-- benchmark_strecha:start -->"
@@ -449,7 +449,7 @@ def main(root, work, weights, device, threads, scenes, output, readme) -> None:
         raise click.ClickException(str(error)) from None
     header = (
         f"Strecha, pycolmap {pycolmap.__version__} CPU SIFT, {threads} threads, SC-Net on "
-        f"{options.device}, weights: "
+        f"{resolve_device(options.device)}, weights: "
         f"{options.weights.name if options.weights else 'none (SC-Net skipped)'}; whole run "
         f"{time.perf_counter() - start:.0f} s, of which {raw_seconds:.0f} s building raw "
         "databases (0: cached). AUC / mAP in %, pose error = max(rotation, translation angle); "
