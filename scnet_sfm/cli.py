@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 from pathlib import Path
 
 import click
@@ -444,6 +445,26 @@ def dataset_from_oanet(src, output, overwrite) -> None:
 
     count = convert_oanet(src, output, overwrite=overwrite)
     click.echo(f"{count} pairs written to {output}")
+
+
+@main.command()
+@click.argument("config_path", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("output_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.argument("overrides", nargs=-1)
+@click.option("--resume", is_flag=True, help="continue from the latest checkpoint in OUTPUT_DIR")
+@user_errors
+def train(config_path: Path, output_dir: Path, overrides: tuple[str, ...], resume: bool) -> None:
+    """Train SC-Net with CONFIG_PATH (configs/train/*.yaml), overridden by key=value pairs.
+
+    Several processes or GPUs: torchrun --nproc_per_node N -m scnet_sfm.cli train ...
+    """
+    from .train import TrainConfig
+    from .train import train as run_training
+
+    config = TrainConfig.from_yaml(config_path, list(overrides))
+    path = run_training(config, output_dir, resume=resume)
+    if int(os.environ.get("RANK", "0")) == 0:  # only rank 0 of a torchrun job reports
+        click.echo(f"weights: {path}")
 
 
 if __name__ == "__main__":

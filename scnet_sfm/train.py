@@ -49,7 +49,6 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-import click
 import cv2
 import numpy as np
 import torch
@@ -805,23 +804,3 @@ def write_final_weights(paths, config, model, runtime, elapsed: float, metrics: 
 # --------------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------------
-
-
-@click.command()
-@click.argument("config_path", type=click.Path(dir_okay=False, path_type=Path))
-@click.argument("output_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--resume", is_flag=True, help="Continue from the latest checkpoint in OUTPUT_DIR.")
-@click.option("--set", "overrides", multiple=True, help="Override a config key: a.b=value.")
-def main(config_path: Path, output_dir: Path, resume: bool, overrides: tuple[str, ...]) -> None:
-    """Train SC-Net with the TrainConfig in CONFIG_PATH, writing to OUTPUT_DIR."""
-    try:
-        config = TrainConfig.from_yaml(config_path, list(overrides))
-        path = train(config, output_dir, resume=resume)
-    except (ConfigError, DataError, WeightsError) as error:
-        raise click.ClickException(str(error)) from None
-    if int(os.environ.get("RANK", "0")) == 0:
-        click.echo(f"weights: {path}")
-
-
-if __name__ == "__main__":
-    main()

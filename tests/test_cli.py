@@ -20,3 +20,17 @@ def test_model_info_bad_weights_is_one_line(tmp_path):
     assert "Traceback" not in result.output
     assert result.output.strip().startswith("Error:")
     assert len(result.output.strip().splitlines()) == 1
+
+
+def test_train_command_runs_a_config_with_overrides(tmp_path):
+    from pathlib import Path
+
+    config = Path(__file__).parents[1] / "configs" / "train" / "tiny_test.yaml"
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["train", str(config), str(out), "steps=2"])
+    assert result.exit_code == 0, result.output
+    assert (out / "weights.safetensors").is_file()
+    assert "weights:" in result.output
+    bad = CliRunner().invoke(main, ["train", str(config), str(tmp_path / "b"), "stpes=2"])
+    assert bad.exit_code == 1
+    assert "stpes" in bad.stderr and "Traceback" not in bad.output
