@@ -81,15 +81,7 @@ def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from scnet_sfm.model.weights import save_weights
 
     torch.manual_seed(0)
-    config = SCNetConfig(
-        num_layers=1,
-        grid_size=8,
-        channels=16,
-        num_heads=2,
-        num_patches=4,
-        encoder_depths=(1, 1),
-        bottleneck_depth=1,
-    )
+    config = SCNetConfig.preset("tiny")
     path = tmp_path_factory.mktemp("weights") / "random.safetensors"
     return save_weights(SCNet(config).eval(), path)
 
