@@ -94,6 +94,9 @@ def model_info(preset: str, weights: str | None) -> None:
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @click.option(
+    "--num-threads", default=0, show_default=True, help="estimation threads (0: all cores)"
+)
+@click.option(
     "--images",
     type=click.Path(path_type=Path),
     help="image folder, for the pictures in the rerun recording",
@@ -120,6 +123,7 @@ def verify(
     output,
     as_json,
     quiet,
+    num_threads,
     images,
     rerun,
     spawn,
@@ -143,6 +147,7 @@ def verify(
         backup=not no_backup,
         output=output,
         progress=not quiet and not as_json,
+        num_threads=num_threads,
     )
     with (
         recording(rerun, spawn=spawn, name="scnet-sfm verify") as opened,

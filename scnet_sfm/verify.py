@@ -15,11 +15,13 @@ Inlier modes:
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -64,6 +66,7 @@ class VerifyOptions:
         backup: copy the database before changing it in place.
         output: write into a copy at this path instead of changing the input.
         progress: show a progress bar on stderr.
+        num_threads: threads for pycolmap's estimation (it releases the GIL); 0 = all cores.
     """
 
     weights: Path | None = None
@@ -78,6 +81,7 @@ class VerifyOptions:
     backup: bool = True
     output: Path | None = None
     progress: bool = True
+    num_threads: int = 0
 
     @classmethod
     def from_dict(cls, values: dict) -> VerifyOptions:
@@ -89,6 +93,8 @@ class VerifyOptions:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
+        if self.num_threads < 0:
+            raise ValueError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
@@ -317,11 +323,11 @@ def run_batches(db, model, options, device, report, on_pair) -> None:
     todo = [pair_id for pair_id in pair_ids if pair_id not in done]
     report.pairs_total = len(pair_ids)
     report.pairs_skipped = len(pair_ids) - len(todo)
-    with progress_bar(len(todo), options.progress) as progress:
+    threads = options.num_threads or os.cpu_count() or 1
+    with progress_bar(len(todo), options.progress) as progress, ThreadPoolExecutor(threads) as pool:
         for chunk_ids in batches(todo, options.batch_size):
-            results = verify_chunk(
-                model, reader, list(db.iter_pairs(chunk_ids)), options, device, on_pair
-            )
+            chunk = list(db.iter_pairs(chunk_ids))
+            results = verify_chunk(model, reader, chunk, options, device, on_pair, pool)
             if not options.dry_run:
                 items = [(p.image_id1, p.image_id2, g) for p, g in results]
                 colmap_io.append_journal(db.path, db.write_geometries(items))
@@ -335,14 +341,25 @@ def run_batches(db, model, options, device, report, on_pair) -> None:
             progress.update(len(chunk_ids))
 
 
-def verify_chunk(model, reader, chunk, options, device, on_pair):
-    """Score one batch of pairs and decide each; returns [(ImagePair, geometry or None)]."""
+def verify_chunk(model, reader, chunk, options, device, on_pair, executor: ThreadPoolExecutor):
+    """Score one batch of pairs and decide each; returns [(ImagePair, geometry or None)].
+
+    Pairs are decided in parallel threads (pycolmap's estimator releases the GIL, and each
+    estimation is seeded, so results do not depend on the thread count); ``on_pair`` runs in
+    this thread, in pair order.
+    """
     scorable = [p for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
     inputs = [reader.read(p) for p in scorable]
     logits = score_pairs(model, inputs, device) if inputs else []
+    geometries = list(
+        executor.map(
+            lambda item, pair_logits: decide_geometry(reader, item, pair_logits, options),
+            inputs,
+            logits,
+        )
+    )
     decided = {}
-    for item, pair_logits in zip(inputs, logits, strict=True):
-        geometry = decide_geometry(reader, item, pair_logits, options)
+    for item, pair_logits, geometry in zip(inputs, logits, geometries, strict=True):
         decided[item.pair.pair_id] = geometry
         if on_pair is not None:
             on_pair(item, pair_logits, geometry)

@@ -306,3 +306,23 @@ def test_verify_options_reject_unknown_keys():
         VerifyOptions.from_dict({"moed": "hybrid"})
     with pytest.raises(ConfigError, match="unknown GeometryOptions key"):
         VerifyOptions.from_dict({"geometry": {"max_error": 3}})
+
+
+def test_results_do_not_depend_on_the_thread_count(synthetic_scene, tiny_weights, tmp_path):
+    written = []
+    for threads in (1, 2):
+        out = tmp_path / f"threads-{threads}.db"
+        result = run_cli(
+            "verify",
+            synthetic_scene.database_path,
+            "--weights",
+            tiny_weights,
+            "--output",
+            out,
+            "--num-threads",
+            threads,
+            "--quiet",
+        )
+        assert result.exit_code == 0, result.output
+        written.append(written_inliers(out))
+    assert written[0] == written[1]
