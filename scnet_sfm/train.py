@@ -146,6 +146,10 @@ class TrainConfig:
         num_threads: torch (and OpenCV) CPU threads per process; None leaves the default.
         device: "auto" (CUDA if available), "cpu", "cuda" or "cuda:<index>".
         bf16: bfloat16 autocast on CUDA (the 8-point solve stays fp32); ignored on CPU.
+        init_weights: start a new run from these weights (scnet_sfm.model.weights format,
+            loaded strictly; their architecture must be the config's model) instead of a
+            random initialization, e.g. to fine-tune the shipped weights. None: random.
+            A resumed run continues from its checkpoint either way.
     """
 
     model: str | SCNetConfig = "small"
@@ -166,6 +170,7 @@ class TrainConfig:
     num_threads: int | None = None
     device: str = "auto"
     bf16: bool = True
+    init_weights: Path | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -217,7 +222,10 @@ class TrainConfig:
 
 
 def _plain_data(value):
-    """Tuples to lists, recursively, so safe YAML and JSON can hold the config."""
+    """Tuples to lists and paths to strings, recursively, so safe YAML and JSON can hold the
+    config."""
+    if isinstance(value, Path):
+        return str(value)
     if isinstance(value, dict):
         return {k: _plain_data(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -396,6 +404,14 @@ def save_checkpoint(paths: RunPaths, model: SCNet, optimizer, step: int, elapsed
     for old in sorted(paths.checkpoints.glob("step_*.pt"))[:-keep]:
         old.unlink()
         old.with_suffix(".safetensors").unlink(missing_ok=True)
+
+
+def load_initial_weights(model: SCNet, path: Path) -> None:
+    """Copy the parameters of a weights file into ``model`` (config.init_weights)."""
+    initial = load_weights(path)
+    if initial.config != model.config:
+        raise WeightsError(f"init_weights {path} holds another architecture than the model")
+    model.load_state_dict(initial.state_dict())
 
 
 def load_checkpoint(paths: RunPaths, step: int, model: SCNet, optimizer, device) -> float:
@@ -606,9 +622,12 @@ def _fit(config: TrainConfig, paths: RunPaths, resume: bool, runtime: Runtime) -
     val_set = PairDataset(split_path(config, paths, "val"))
 
     torch.manual_seed(config.seed)  # the same initial weights on every rank
-    model = SCNet(config.model_config()).to(runtime.device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    model = SCNet(config.model_config())
     start_step = (latest_checkpoint_step(paths) or 0) if resume else 0
+    if config.init_weights is not None and not start_step:
+        load_initial_weights(model, config.init_weights)
+    model = model.to(runtime.device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     elapsed = 0.0
     if start_step:
         elapsed = load_checkpoint(paths, start_step, model, optimizer, runtime.device)

@@ -27,7 +27,7 @@ from scnet_sfm.data.dataset import (
 )
 from scnet_sfm.data.synthetic import SyntheticDatasetOptions
 from scnet_sfm.model.scnet import SCNet
-from scnet_sfm.model.weights import read_metadata
+from scnet_sfm.model.weights import WeightsError, read_metadata, save_weights
 from scnet_sfm.train import TrainConfig, fit, pose_map, train
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
@@ -199,6 +199,23 @@ def test_training_writes_checkpoints_metrics_config_and_resumes(tmp_path):
         train(config, straight)
     with pytest.raises(ConfigError, match="differs"):
         train(tiny_config(steps=6), straight, resume=True)
+
+
+def test_init_weights_start_a_new_run_from_a_file(tmp_path):
+    config = tiny_config(steps=2, lr=1e-12, lr_final=1e-12)
+    initial = SCNet(config.model_config())
+    torch.nn.init.normal_(next(initial.parameters()))  # unlike the seeded initialization
+    path = save_weights(initial, tmp_path / "initial.safetensors")
+    weights = train(
+        tiny_config(steps=2, lr=1e-12, lr_final=1e-12, init_weights=str(path)), tmp_path / "run"
+    )
+    for key, value in load_file(str(weights)).items():
+        torch.testing.assert_close(value, initial.state_dict()[key], atol=1e-6, rtol=0)
+
+    other = SCNet(TrainConfig.from_dict({"model": "small"}).model_config())
+    mismatch = save_weights(other, tmp_path / "small.safetensors")
+    with pytest.raises(WeightsError, match="another architecture"):
+        train(tiny_config(init_weights=str(mismatch)), tmp_path / "mismatch")
 
 
 def free_port() -> int:
