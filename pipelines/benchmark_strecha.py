@@ -40,9 +40,10 @@ import pycolmap
 from scnet_sfm import colmap_io
 from scnet_sfm import evaluate as ev
 from scnet_sfm.colmap_io import ColmapDatabase
+from scnet_sfm.device import resolve_device
 from scnet_sfm.geometry import GeometryOptions, normalize_keypoints
 from scnet_sfm.model.weights import WeightsError, default_weights_path
-from scnet_sfm.verify import VerifyOptions, resolve_device, verify_database
+from scnet_sfm.verify import VerifyOptions, verify_database
 
 VARIANTS = {"ratio": 0.8, "mnn": 1.0}  # SIFT max_ratio; 1.0 turns the ratio test off
 README_START = "<!-- benchmark_strecha:start -->"

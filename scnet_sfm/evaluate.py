@@ -708,7 +708,8 @@ def score_raw_matches(
     Works on a scratch copy, because pycolmap writes the header of every database it opens.
     """
     from .colmap_io import ColmapDatabase
-    from .verify import MIN_CORRESPONDENCES, PairReader, batches, load_model, resolve_device
+    from .device import resolve_device
+    from .verify import MIN_CORRESPONDENCES, PairReader, batches, load_model
     from .verify import score_pairs as score_batch
 
     torch_device = resolve_device(device)

@@ -69,6 +69,7 @@ from .data.dataset import (
     write_synthetic,
 )
 from .data.synthetic import SyntheticDatasetOptions
+from .device import resolve_device
 from .model.loss import LossConfig, scnet_loss
 from .model.scnet import SCNet, SCNetConfig
 from .model.weights import WeightsError, load_weights, save_weights
@@ -255,17 +256,6 @@ class Runtime:
     def barrier(self) -> None:
         if self.world_size > 1:
             dist.barrier()
-
-
-def resolve_device(name: str, local_rank: int) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        name = f"cuda:{local_rank}"
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {name} requested but CUDA is not available")
-    return device
 
 
 def start_runtime(config: TrainConfig) -> Runtime:

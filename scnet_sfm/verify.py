@@ -32,6 +32,7 @@ import torch
 from . import colmap_io
 from .colmap_io import ColmapDatabase, DatabaseError, ImagePair
 from .config import from_mapping
+from .device import resolve_device
 from .geometry import (
     GeometryOptions,
     consistent_matches,
@@ -143,14 +144,6 @@ class PairInput:
     valid: np.ndarray  # [M] bool: both keypoints could be normalized
     keypoints1: np.ndarray  # [K1, 2] pixel keypoints of image 1 (all of them)
     keypoints2: np.ndarray  # [K2, 2]
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for but no CUDA device is available")
-    return torch.device(name)
 
 
 def load_model(weights: Path | None, device: torch.device) -> SCNet:
