@@ -64,14 +64,13 @@ from scnet_sfm.mapping import (
     match_features,
     reconstruct,
 )
-from scnet_sfm.model.weights import WeightsError, load_weights
+from scnet_sfm.model.weights import WeightsError
 from scnet_sfm.train import (
     TrainConfig,
-    evaluate,
-    start_runtime,
-    stop_runtime,
+    format_scores,
+    plot_training_curves,
     train,
-    val_loader,
+    validate_weights,
 )
 
 # scnet_sfm.train draws its own synthetic splits from seed and seed + 1.
@@ -242,40 +241,6 @@ def write_mix(path: Path, real: list[Path], repeat: int, config: TrainConfig) ->
     return write_pairs(path, records, attrs={"generator": json.dumps(generator)}, overwrite=True)
 
 
-def validate_initial(config: TrainConfig) -> dict:
-    """The validation metrics of ``config.init_weights`` before any training step."""
-    runtime = start_runtime(config)
-    try:
-        model = load_weights(config.init_weights, runtime.device)
-        loader = val_loader(PairDataset(config.data.val), config.val_batch_size)
-        return evaluate(model, loader, runtime, config, step=0)
-    finally:
-        stop_runtime(runtime)
-
-
-def plot_curves(metrics: Path, initial: dict, path: Path) -> Path:
-    """Training and validation loss, validation F and pose mAP against the step (the initial
-    weights' validation drawn at step 0)."""
-    from matplotlib.figure import Figure
-
-    rows = [{"step": 0, **initial}] + [json.loads(line) for line in metrics.open()]
-    steps = [row["step"] for row in rows]
-    figure = Figure(figsize=(10, 4), layout="constrained")
-    loss, scores = figure.subplots(1, 2)
-    trained = [row for row in rows if "train_loss" in row]
-    loss.plot([r["step"] for r in trained], [r["train_loss"] for r in trained], label="train")
-    loss.plot(steps, [row["val_loss"] for row in rows], "o-", label="val (real)")
-    loss.set(xlabel="step", ylabel="loss")
-    for key in ("precision", "recall", "f1", "map5", "map20"):
-        scores.plot(steps, [row[key] for row in rows], "o-", label=key)
-    scores.set(xlabel="step", ylabel="validation (held-apart real scene)", ylim=(0, 1))
-    for axes in (loss, scores):
-        axes.grid(alpha=0.3)
-        axes.legend(fontsize="small")
-    figure.savefig(path, dpi=120)
-    return path
-
-
 # --------------------------------------------------------------------------- command line
 
 
@@ -360,13 +325,15 @@ def main(
             click.echo(f"training pairs: {write_mix(mix, real, real_repeat, config)} in {mix}")
         data = dataclasses.replace(config.data, train=str(mix), val=str(files[val_scene]))
         config = dataclasses.replace(config, data=data)
-        initial = validate_initial(config)
+        initial = validate_weights(config, config.init_weights)
         weights = train(config, out / "train", resume=resume)
     except (ConfigError, DataError, WeightsError, MappingError, colmap_io.DatabaseError) as error:
         raise click.ClickException(str(error)) from None
     metrics = out / "train" / "metrics.jsonl"
     final = json.loads(metrics.read_text().splitlines()[-1])
-    figure = plot_curves(metrics, initial, out / "training_curve.png")
+    figure = plot_training_curves(
+        metrics, initial, out / "training_curve.png", "held-apart real scene"
+    )
     summary = {
         "scenes": [{**dataclasses.asdict(r), "inlier_ratio": r.inlier_ratio} for r in reports],
         "val_scene": val_scene,
@@ -378,13 +345,6 @@ def main(
     click.echo(f"initial weights on {val_scene}: {format_scores(initial)}")
     click.echo(f"fine-tuned on {val_scene}: {format_scores(final)}")
     click.echo(f"weights: {weights}; curves: {figure}")
-
-
-def format_scores(row: dict) -> str:
-    return (
-        f"val loss {row['val_loss']:.4f}, P {row['precision']:.3f} R {row['recall']:.3f} "
-        f"F {row['f1']:.3f}, mAP@5 {row['map5']:.3f} mAP@20 {row['map20']:.3f}"
-    )
 
 
 if __name__ == "__main__":

@@ -452,6 +452,44 @@ def dataset_from_oanet(src, output, overwrite) -> None:
     click.echo(f"{count} pairs written to {output}")
 
 
+@dataset.command("render")
+@click.argument("output", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--scenes", default=1000, show_default=True, help="scenes to render")
+@click.option("--first-scene", default=0, show_default=True, help="index of the first scene")
+@click.option("--seed", default=0, show_default=True, help="scene i depends on (seed, i)")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="RenderOptions YAML (configs/data/rendered.yaml)  [default: the built-in defaults]",
+)
+@click.option(
+    "--textures",
+    multiple=True,
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    help="a folder of texture photos (repeatable; added to the config's texture_dirs)",
+)
+@click.option("--workers", default=0, show_default=True, help="render processes (0: this one)")
+@click.option("--chunk-scenes", default=100, show_default=True, help="scenes per resumable chunk")
+@click.option("--set", "overrides", multiple=True, help="override a config key: key=value")
+@user_errors
+def dataset_render(
+    output, scenes, first_scene, seed, config_path, textures, workers, chunk_scenes, overrides
+) -> None:
+    """Render textured scenes, match them with pycolmap SIFT and label the matches."""
+    from .config import apply_overrides, from_mapping, load_yaml
+    from .data.rendered import RenderOptions, write_rendered
+
+    values = apply_overrides(load_yaml(config_path) if config_path else {}, list(overrides))
+    values["texture_dirs"] = [*values.get("texture_dirs", []), *map(str, textures)]
+    options = from_mapping(RenderOptions, values)
+    scene_range = range(first_scene, first_scene + scenes)
+    path, count = write_rendered(
+        output, scene_range, options, seed, workers, chunk_scenes, progress=True
+    )
+    click.echo(f"{count} pairs of {scenes} scenes in {path}")
+
+
 @main.command()
 @click.argument("config_path", type=click.Path(dir_okay=False, path_type=Path))
 @click.argument("output_dir", type=click.Path(file_okay=False, path_type=Path))

@@ -592,6 +592,42 @@ class TrainResult:
     metrics: dict
 
 
+def validate_weights(config: TrainConfig, weights: str | Path) -> dict:
+    """Validation metrics of a weights file on ``config.data.val`` (a pairs file), as a run
+    reports them: e.g. the initial weights of a fine-tuning run, drawn at step 0."""
+    runtime = start_runtime(config)
+    try:
+        model = load_weights(weights, runtime.device)
+        loader = val_loader(PairDataset(config.data.val), config.val_batch_size)
+        return evaluate(model, loader, runtime, config, step=0)
+    finally:
+        stop_runtime(runtime)
+
+
+def plot_training_curves(metrics: Path, initial: dict, path: Path, val_label: str) -> Path:
+    """Training and validation loss, validation P / R / F and pose mAP against the step, from a
+    run's metrics.jsonl (``initial``: the starting weights' validation, drawn at step 0)."""
+    from matplotlib.figure import Figure
+
+    lines = Path(metrics).read_text().splitlines()
+    rows = [{"step": 0, **initial}] + [json.loads(line) for line in lines]
+    steps = [row["step"] for row in rows]
+    figure = Figure(figsize=(10, 4), layout="constrained")
+    loss, scores = figure.subplots(1, 2)
+    trained = [row for row in rows if "train_loss" in row]
+    loss.plot([r["step"] for r in trained], [r["train_loss"] for r in trained], label="train")
+    loss.plot(steps, [row["val_loss"] for row in rows], "o-", label=f"val ({val_label})")
+    loss.set(xlabel="step", ylabel="loss")
+    for key in ("precision", "recall", "f1", "map5", "map20"):
+        scores.plot(steps, [row[key] for row in rows], "o-", label=key)
+    scores.set(xlabel="step", ylabel=f"validation ({val_label})", ylim=(0, 1))
+    for axes in (loss, scores):
+        axes.grid(alpha=0.3)
+        axes.legend(fontsize="small")
+    figure.savefig(path, dpi=120)
+    return Path(path)
+
+
 def train(config: TrainConfig, output_dir: str | Path, resume: bool = False) -> Path:
     """Train (or resume) a run in ``output_dir``; returns the final weights path."""
     return fit(config, output_dir, resume).weights_path
@@ -788,9 +824,15 @@ class TrainingLoop:
 def format_metrics(row: dict) -> str:
     return (
         f"step {row['step']}: train loss {row.get('train_loss', float('nan')):.4f}, "
+        f"{format_scores(row)} ({row['elapsed_s']:.0f} s)"
+    )
+
+
+def format_scores(row: dict) -> str:
+    """The validation scores of a metrics row, on one line."""
+    return (
         f"val loss {row['val_loss']:.4f}, P {row['precision']:.3f} R {row['recall']:.3f} "
-        f"F {row['f1']:.3f}, mAP@5 {row['map5']:.3f} mAP@20 {row['map20']:.3f} "
-        f"({row['elapsed_s']:.0f} s)"
+        f"F {row['f1']:.3f}, mAP@5 {row['map5']:.3f} mAP@20 {row['map20']:.3f}"
     )
 
 

@@ -28,7 +28,15 @@ from scnet_sfm.data.dataset import (
 from scnet_sfm.data.synthetic import SyntheticDatasetOptions
 from scnet_sfm.model.scnet import SCNet
 from scnet_sfm.model.weights import WeightsError, read_metadata, save_weights
-from scnet_sfm.train import TrainConfig, fit, pose_map, train
+from scnet_sfm.train import (
+    TrainConfig,
+    fit,
+    format_scores,
+    plot_training_curves,
+    pose_map,
+    train,
+    validate_weights,
+)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 
@@ -216,6 +224,20 @@ def test_init_weights_start_a_new_run_from_a_file(tmp_path):
     mismatch = save_weights(other, tmp_path / "small.safetensors")
     with pytest.raises(WeightsError, match="another architecture"):
         train(tiny_config(init_weights=str(mismatch)), tmp_path / "mismatch")
+
+
+def test_validate_weights_reproduces_the_runs_final_validation_and_curves_plot(tmp_path):
+    weights = train(tiny_config(), tmp_path / "run")
+    final = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
+    data = {**tiny_config().to_dict()["data"], "val": str(tmp_path / "run" / "data" / "val.h5")}
+    scores = validate_weights(tiny_config(data=data), weights)
+    for key in ("val_loss", "precision", "recall", "f1", "map5", "map20"):
+        assert scores[key] == pytest.approx(final[key], abs=1e-6), key
+    figure = plot_training_curves(
+        tmp_path / "run" / "metrics.jsonl", scores, tmp_path / "curve.png", "generated"
+    )
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "F 0." in format_scores(scores) or "F 1." in format_scores(scores)
 
 
 def free_port() -> int:

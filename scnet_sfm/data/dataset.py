@@ -7,12 +7,17 @@ Layout (h5py), one file per split::
     /<pair name>/          one group per pair; the sorted names are the dataset order
         corr       [N, 4] float32  x1, y1, x2, y2 in normalized camera coordinates
         distances  [N]    float32  squared symmetric epipolar distance under the true
-                                   geometry; a correspondence is an inlier if < 1e-4
-        E          [3, 3] float64  true essential matrix, x2^T E x1 = 0, unit Frobenius norm
+                                   geometry; a correspondence is an inlier if < 1e-4.
+                                   Writers that know the exact correspondence (rendered
+                                   scenes) give matches it proves wrong 1.0, however close
+                                   to their epipolar line they lie
+        E          [3, 3] float64  true essential matrix, x2^T E x1 = 0 in corr's coordinates
+                                   (for corr normalized with a guessed focal length, the
+                                   matrix of those coordinates), unit Frobenius norm
         R          [3, 3] float64  true relative rotation, x2 = R x1 + t
         t          [3]    float64  true relative translation, unit norm
-        attrs:     source (str: "synthetic", a dataset or scene name), image1, image2 (str,
-                   empty when the pair has no images), any other writer attrs
+        attrs:     source (str: "synthetic", "rendered", a dataset or scene name), image1,
+                   image2 (str, empty when the pair has no images), any other writer attrs
 
 Pairs have different N. :func:`collate_pairs` pads a batch to its largest N with a boolean
 mask (True = real correspondence, the model's ``mask``), after optionally subsampling pairs
@@ -98,6 +103,32 @@ def write_pairs(
             _write_group(handle, pair, pair.name or f"pair_{index:07d}")
             count += 1
     tmp.replace(path)  # a crashed writer never leaves a truncated file under the real name
+    return count
+
+
+def concatenate_pairs(
+    path: str | Path, sources: Sequence[str | Path], attrs: dict | None = None
+) -> int:
+    """Join pairs files (pair names must differ) into a new file; returns the pair count."""
+    path = Path(path)
+    if path.exists():
+        raise DataError(f"{path} exists; remove it first")
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    count = 0
+    with h5py.File(tmp, "w") as handle:
+        handle.attrs["format"] = FORMAT
+        handle.attrs["version"] = VERSION
+        for key, value in (attrs or {}).items():
+            handle.attrs[key] = value
+        for source in sources:
+            PairDataset(source).close()  # checks the format and version
+            with h5py.File(source, "r") as inputs:
+                for name in inputs:
+                    if name in handle:
+                        raise DataError(f"pair {name!r} of {source} is already in {path}")
+                    inputs.copy(inputs[name], handle, name)
+                    count += 1
+    tmp.replace(path)
     return count
 
 

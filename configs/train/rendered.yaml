@@ -1,0 +1,28 @@
+# The shipped scnet-small weights, stage 2: fine-tune the weights pre-trained on generated
+# pairs (configs/train/small_synthetic.yaml) on rendered scenes with real SIFT matching:
+#   nice -n 5 python pipelines/train_rendered.py configs/train/rendered.yaml \
+#       --out outputs/train_rendered --textures PHOTOS_DIR [--textures ...] \
+#       --install scnet_sfm/model/weights/scnet-small.safetensors
+# The pipeline renders data.train / data.val (configs/data/rendered.yaml) before training; run
+# alone with scnet-sfm train, point them at pairs files made by `scnet-sfm dataset render`.
+model: small
+init_weights: scnet_sfm/model/weights/scnet-small.safetensors
+data:
+  train: outputs/rendered/train.h5
+  val: outputs/rendered/val.h5
+  max_correspondences: 1000
+batch_size: 8
+val_batch_size: 16
+# About an hour on two CPU threads (about 0.7 s a step, plus the validations).
+steps: 4000
+# Twice the pre-training rate: the new data should move the weights within one short run.
+lr: 2.0e-4
+lr_final: 4.0e-6
+lr_decay_fraction: 1.0
+# The initial weights already trained with lambda 0.5: keep it on from the first step.
+regression_start_fraction: 0.0
+val_interval: 500
+keep_checkpoints: 2
+seed: 0
+num_threads: 2
+device: auto

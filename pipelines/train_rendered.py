@@ -1,0 +1,128 @@
+"""Render training scenes, fine-tune SC-Net on them, plot the curves, install the weights.
+
+    nice -n 5 python pipelines/train_rendered.py configs/train/rendered.yaml \
+        --out outputs/train_rendered --data-dir outputs/rendered \
+        --textures ../shared/data/sacre_coeur/images --textures ... \
+        --install scnet_sfm/model/weights/scnet-small.safetensors
+
+1. ``DATA_DIR/val.h5`` and ``DATA_DIR/train.h5``: ``--val-scenes`` and ``--train-scenes``
+   rendered scenes (scnet_sfm.data.rendered, options from ``--render-config``), from two seeds
+   so that validation scenes are never trained on. Kept when they exist with the same settings
+   (also when made beforehand with ``scnet-sfm dataset render``); chunked, so an interrupted
+   rendering resumes.
+2. The validation of the config's ``init_weights`` before training (step 0 of the curves).
+3. ``scnet_sfm.train`` in ``OUT/train`` (``--resume`` continues it).
+4. ``OUT/training_curve.png``, ``OUT/report.json``; with ``--install``, the final weights are
+   copied into place after checking that they load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import click
+
+from scnet_sfm.config import ConfigError, from_mapping, load_yaml
+from scnet_sfm.data.dataset import DataError
+from scnet_sfm.data.rendered import RenderOptions, write_rendered
+from scnet_sfm.model.weights import WeightsError, load_weights
+from scnet_sfm.train import (
+    TrainConfig,
+    format_scores,
+    plot_training_curves,
+    train,
+    validate_weights,
+)
+
+TRAIN_SEED, VAL_SEED = 0, 1
+
+
+def render_splits(data_dir: Path, options: RenderOptions, scenes: dict, workers: int) -> dict:
+    """{split: pairs file} for "train" and "val", rendered if not there yet."""
+    files = {}
+    for split, seed in (("val", VAL_SEED), ("train", TRAIN_SEED)):
+        path, count = write_rendered(
+            data_dir / f"{split}.h5", range(scenes[split]), options, seed, workers, progress=True
+        )
+        click.echo(f"{split}: {count} pairs of {scenes[split]} scenes in {path}")
+        files[split] = path
+    return files
+
+
+@click.command()
+@click.argument("config_path", type=click.Path(dir_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option(
+    "--data-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("outputs/rendered"),
+    show_default=True,
+    help="where the rendered pairs files are (or go)",
+)
+@click.option(
+    "--render-config",
+    type=click.Path(dir_okay=False, exists=True, path_type=Path),
+    default=Path("configs/data/rendered.yaml"),
+    show_default=True,
+)
+@click.option(
+    "--textures",
+    multiple=True,
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    help="a folder of texture photos (repeatable)",
+)
+@click.option("--train-scenes", default=2000, show_default=True)
+@click.option("--val-scenes", default=120, show_default=True)
+@click.option("--workers", default=2, show_default=True, help="render processes")
+@click.option("--resume", is_flag=True, help="continue the training run in OUT/train")
+@click.option("--install", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--set", "overrides", multiple=True, help="override a config key: a.b=value")
+def main(
+    config_path,
+    out,
+    data_dir,
+    render_config,
+    textures,
+    train_scenes,
+    val_scenes,
+    workers,
+    resume,
+    install,
+    overrides,
+) -> None:
+    """Rendered pairs, the initial validation, training, curves and (optionally) install."""
+    try:
+        config = TrainConfig.from_yaml(config_path, list(overrides))
+        if config.init_weights is None:
+            raise ConfigError("the config names no init_weights to fine-tune")
+        values = load_yaml(render_config)
+        values["texture_dirs"] = [*values.get("texture_dirs", []), *map(str, textures)]
+        options = from_mapping(RenderOptions, values)
+        scenes = {"train": train_scenes, "val": val_scenes}
+        files = render_splits(data_dir, options, scenes, workers)
+        data = dataclasses.replace(config.data, train=str(files["train"]), val=str(files["val"]))
+        config = dataclasses.replace(config, data=data)
+        initial = validate_weights(config, config.init_weights)
+        weights = train(config, out / "train", resume=resume)
+        if install is not None:
+            load_weights(weights)  # never install a file the package could not load
+            shutil.copyfile(weights, install)
+    except (ConfigError, DataError, WeightsError) as error:
+        raise click.ClickException(str(error)) from None
+    metrics = out / "train" / "metrics.jsonl"
+    final = json.loads(metrics.read_text().splitlines()[-1])
+    figure = plot_training_curves(metrics, initial, out / "training_curve.png", "rendered scenes")
+    report = {"initial_validation": initial, "final_validation": final, "weights": str(weights)}
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    click.echo(f"initial: {format_scores(initial)}")
+    click.echo(f"final:   {format_scores(final)}")
+    click.echo(
+        f"weights: {weights}; curves: {figure}" + (f"; installed: {install}" if install else "")
+    )
+
+
+if __name__ == "__main__":
+    main()
