@@ -10,9 +10,14 @@
    so that validation scenes are never trained on. Kept when they exist with the same settings
    (also when made beforehand with ``scnet-sfm dataset render``); chunked, so an interrupted
    rendering resumes.
-2. The validation of the config's ``init_weights`` before training (step 0 of the curves).
-3. ``scnet_sfm.train`` in ``OUT/train`` (``--resume`` continues it).
-4. ``OUT/training_curve.png``, ``OUT/report.json``; with ``--install``, the final weights are
+2. ``OUT/data/train_mix.h5``: the rendered training pairs and ``--synthetic-pairs`` generated
+   ones (``data.synthetic.pairs`` of the config, a seed stream of their own). Rendered pairs
+   at 640 x 480 have a few hundred matches; the generated ones keep large N (up to 2000, as
+   1536 px photos give) in the mix, so the weights do not forget them.
+3. The validation of the config's ``init_weights`` before training (step 0 of the curves).
+4. ``scnet_sfm.train`` in ``OUT/train`` (``--resume`` continues it), validated on the rendered
+   validation scenes.
+5. ``OUT/training_curve.png``, ``OUT/report.json``; with ``--install``, the final weights are
    copied into place after checking that they load.
 """
 
@@ -26,7 +31,7 @@ from pathlib import Path
 import click
 
 from scnet_sfm.config import ConfigError, from_mapping, load_yaml
-from scnet_sfm.data.dataset import DataError
+from scnet_sfm.data.dataset import DataError, concatenate_pairs, read_file_attrs, write_synthetic
 from scnet_sfm.data.rendered import RenderOptions, write_rendered
 from scnet_sfm.model.weights import WeightsError, load_weights
 from scnet_sfm.train import (
@@ -38,6 +43,8 @@ from scnet_sfm.train import (
 )
 
 TRAIN_SEED, VAL_SEED = 0, 1
+# scnet_sfm.train draws its own synthetic splits from seed and seed + 1.
+SYNTHETIC_SEED_OFFSET = 2
 
 
 def render_splits(data_dir: Path, options: RenderOptions, scenes: dict, workers: int) -> dict:
@@ -50,6 +57,30 @@ def render_splits(data_dir: Path, options: RenderOptions, scenes: dict, workers:
         click.echo(f"{split}: {count} pairs of {scenes[split]} scenes in {path}")
         files[split] = path
     return files
+
+
+def training_file(out: Path, rendered: Path, config: TrainConfig, synthetic_pairs: int) -> Path:
+    """The rendered pairs plus generated ones in one file (the rendered file alone for 0)."""
+    if synthetic_pairs == 0:
+        return rendered
+    synthetic = out / "data" / "synthetic.h5"
+    seed = config.seed + SYNTHETIC_SEED_OFFSET
+    if not synthetic.exists():
+        write_synthetic(synthetic, synthetic_pairs, config.data.synthetic.pairs, seed)
+    mix = out / "data" / "train_mix.h5"
+    generator = json.dumps(
+        {
+            "rendered": read_file_attrs(rendered)["generator"],
+            "synthetic": read_file_attrs(synthetic)["generator"],
+        }
+    )
+    if mix.exists():
+        if read_file_attrs(mix).get("generator") != generator:
+            raise DataError(f"{mix} mixes other files; remove {out / 'data'} to make it again")
+        return mix
+    count = concatenate_pairs(mix, [rendered, synthetic], attrs={"generator": generator})
+    click.echo(f"training pairs: {count} in {mix}")
+    return mix
 
 
 @click.command()
@@ -76,6 +107,7 @@ def render_splits(data_dir: Path, options: RenderOptions, scenes: dict, workers:
 )
 @click.option("--train-scenes", default=2000, show_default=True)
 @click.option("--val-scenes", default=120, show_default=True)
+@click.option("--synthetic-pairs", default=2500, show_default=True, help="generated pairs mixed in")
 @click.option("--workers", default=2, show_default=True, help="render processes")
 @click.option("--resume", is_flag=True, help="continue the training run in OUT/train")
 @click.option("--install", type=click.Path(dir_okay=False, path_type=Path))
@@ -88,6 +120,7 @@ def main(
     textures,
     train_scenes,
     val_scenes,
+    synthetic_pairs,
     workers,
     resume,
     install,
@@ -103,7 +136,8 @@ def main(
         options = from_mapping(RenderOptions, values)
         scenes = {"train": train_scenes, "val": val_scenes}
         files = render_splits(data_dir, options, scenes, workers)
-        data = dataclasses.replace(config.data, train=str(files["train"]), val=str(files["val"]))
+        train_file = training_file(out, files["train"], config, synthetic_pairs)
+        data = dataclasses.replace(config.data, train=str(train_file), val=str(files["val"]))
         config = dataclasses.replace(config, data=data)
         initial = validate_weights(config, config.init_weights)
         weights = train(config, out / "train", resume=resume)

@@ -11,6 +11,16 @@ data:
   train: outputs/rendered/train.h5
   val: outputs/rendered/val.h5
   max_correspondences: 1000
+  synthetic:
+    # The generated pairs the pipeline mixes in (--synthetic-pairs; the pre-training ranges).
+    pairs:
+      num_correspondences: [200, 2000]
+      inlier_ratio: [0.05, 0.6]
+      field_of_view: [0.3, 1.0]
+      noise_px: [0.5, 2.0]
+      near_epipolar_fraction: [0.0, 0.3]
+      repeated_texture_fraction: [0.0, 0.3]
+      clustered_fraction: [0.0, 0.3]
 batch_size: 8
 val_batch_size: 16
 # About an hour on two CPU threads (about 0.7 s a step, plus the validations).
