@@ -237,6 +237,11 @@ def consistent_matches(
     return np.nan_to_num(error, nan=np.inf) < max_error_px**2
 
 
+def is_homography(geometry: pycolmap.TwoViewGeometry) -> bool:
+    """Whether the geometry is a homography (PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC)."""
+    return geometry.config in _HOMOGRAPHY_CONFIGS
+
+
 def is_verified(geometry: pycolmap.TwoViewGeometry, options: GeometryOptions | None = None) -> bool:
     """Whether COLMAP would keep this geometry: a model was found with enough inliers.
 

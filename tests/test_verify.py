@@ -326,3 +326,66 @@ def test_results_do_not_depend_on_the_thread_count(synthetic_scene, tiny_weights
         assert result.exit_code == 0, result.output
         written.append(written_inliers(out))
     assert written[0] == written[1]
+
+
+def _facade_pair(seed: int = 0):
+    """A pair of views of a facade (plane z = 10) with 30 % of the scene off the plane, and
+    uniform outliers: keypoints, matches (i, i) and which of them are planar / true."""
+    rng = np.random.default_rng(seed)
+    camera = pycolmap.Camera(
+        model="SIMPLE_PINHOLE", width=1000, height=800, params=[800.0, 500.0, 400.0]
+    )
+    planar = np.c_[rng.uniform(-4, 4, (420, 2)), np.full(420, 10.0)]
+    off_plane = np.c_[rng.uniform(-3, 3, (180, 2)), rng.uniform(4, 8, 180)]
+    points = np.vstack([planar, off_plane])
+    rotation = pycolmap.Rotation3d(np.array([0.0, 0.15, 0.0]))
+    cam2_from_world = pycolmap.Rigid3d(rotation, np.array([-2.0, 0.1, 0.3]))
+    first = np.array([camera.img_from_cam(p) for p in points])
+    second = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
+    outliers = rng.uniform(0, 1, (300, 4)) * [1000, 800, 1000, 800]
+    keypoints1 = np.vstack([first, outliers[:, :2]]) + rng.normal(scale=0.3, size=(900, 2))
+    keypoints2 = np.vstack([second, outliers[:, 2:]]) + rng.normal(scale=0.3, size=(900, 2))
+    kinds = np.array(["plane"] * 420 + ["off"] * 180 + ["outlier"] * 300)
+    return camera, keypoints1, keypoints2, kinds
+
+
+class _Cameras:
+    def __init__(self, camera):
+        self._camera = camera
+
+    def camera(self, image_id: int) -> pycolmap.Camera:
+        return self._camera
+
+
+def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
+    from scnet_sfm.colmap_io import ImagePair
+    from scnet_sfm.verify import PairInput, decide_geometry
+
+    camera, keypoints1, keypoints2, kinds = _facade_pair()
+    matches = np.repeat(np.arange(len(kinds), dtype=np.uint32)[:, None], 2, axis=1)
+    pair = ImagePair(pycolmap.image_pair_to_pair_id(1, 2), 1, 2, matches)
+    item = PairInput(
+        pair,
+        np.zeros((len(kinds), 4), np.float32),
+        np.ones(len(kinds), bool),
+        keypoints1,
+        keypoints2,
+    )
+    # The network is sure of the facade only: pruning leaves a planar-looking set.
+    logits = np.where(kinds == "plane", 5.0, -5.0)
+    geometry = decide_geometry(_Cameras(camera), item, logits, VerifyOptions(mode="hybrid"))
+    inliers = np.asarray(geometry.inlier_matches)[:, 0]
+    assert geometry.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    assert (kinds[inliers] == "off").sum() > 0.95 * 180
+    assert (kinds[inliers] == "outlier").sum() < 5
+    # A truly planar scene stays planar: only the facade, no off-plane points.
+    facade = kinds != "off"
+    item = PairInput(
+        ImagePair(pair.pair_id, 1, 2, matches[facade]),
+        item.corr[facade],
+        item.valid[facade],
+        keypoints1,
+        keypoints2,
+    )
+    geometry = decide_geometry(_Cameras(camera), item, logits[facade], VerifyOptions())
+    assert geometry.config == pycolmap.TwoViewGeometryConfiguration.PLANAR

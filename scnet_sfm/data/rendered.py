@@ -450,8 +450,9 @@ def photometric(rng, rendering: Rendering, options: RenderOptions) -> np.ndarray
     return np.clip(np.round(image), 0, 255).astype(np.uint8)
 
 
-def shade(rng, patches: list[Patch], rendering: Rendering, light: np.ndarray) -> Rendering:
+def shade(patches: list[Patch], rendering: Rendering, light: np.ndarray) -> Rendering:
     """Lambertian shading of each patch under the view's light (lighting changes by view)."""
+    # The last factor is for surface -1 (no patch), which stays black.
     factors = np.array([0.35 + 0.65 * abs(p.normal @ light) for p in patches] + [1.0])
     image = rendering.image * factors[rendering.surface].astype(np.float32)
     return Rendering(image, rendering.surface, rendering.inverse_depth)
@@ -565,15 +566,16 @@ def label_matches(x1, x2, view1: View, view2: View, renderings, options: RenderO
     return distances.astype(np.float32), essential, rotation, translation
 
 
-def pair_record(rng, views, renderings, features, name: str, options: RenderOptions):
-    """The labelled record of views (0, 1) with their features, or None if too few matches."""
+def pair_record(rng, views, renderings, features, pipeline: SiftPipeline, name: str, options):
+    """The labelled record of two views (each a pair: views, renderings, features), or None
+    if they have too few matches."""
     mutual_nn = bool(rng.random() < options.mutual_nn_fraction)
     known_focal = bool(rng.random() >= options.unknown_focal_fraction)
-    matches = features["pipeline"].match(features["first"], features["second"], mutual_nn)
+    matches = pipeline.match(features[0], features[1], mutual_nn)
     if len(matches) < options.min_matches:
         return None
-    x1 = features["first"].xy[matches[:, 0]]
-    x2 = features["second"].xy[matches[:, 1]]
+    x1 = features[0].xy[matches[:, 0]]
+    x2 = features[1].xy[matches[:, 1]]
     distances, essential, rotation, translation = label_matches(
         x1, x2, views[0], views[1], renderings, options
     )
@@ -620,7 +622,7 @@ def render_scene(rng, textures: list[np.ndarray], options: RenderOptions):
     for view in views:
         light = base_light + rng.normal(scale=0.5, size=3)
         rendering = render_view(patches, view, options)
-        rendering = shade(rng, patches, rendering, light / np.linalg.norm(light))
+        rendering = shade(patches, rendering, light / np.linalg.norm(light))
         photos.append(photometric(rng, rendering, options))
         renderings.append(rendering)
     return views, photos, renderings
@@ -639,7 +641,8 @@ def scene_records(
             rng,
             (views[i], views[j]),
             (renderings[i], renderings[j]),
-            {"pipeline": pipeline, "first": features[i], "second": features[j]},
+            (features[i], features[j]),
+            pipeline,
             f"scene_{index:06d}_{i}_{j}",
             options,
         )
