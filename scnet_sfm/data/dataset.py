@@ -29,7 +29,8 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -84,6 +85,21 @@ class PairRecord:
             raise DataError(f"pair name {self.name!r} must not contain '/'")
 
 
+@contextmanager
+def _new_pairs_file(path: Path, attrs: dict | None) -> Iterator[h5py.File]:
+    """An open pairs file with its root attrs; it appears under ``path`` only when complete,
+    so a crashed writer never leaves a truncated file under the real name."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with h5py.File(tmp, "w") as handle:
+        handle.attrs["format"] = FORMAT
+        handle.attrs["version"] = VERSION
+        for key, value in (attrs or {}).items():
+            handle.attrs[key] = value
+        yield handle
+    tmp.replace(path)
+
+
 def write_pairs(
     path: str | Path, pairs: Iterable[PairRecord], attrs: dict | None = None, overwrite=False
 ) -> int:
@@ -91,18 +107,11 @@ def write_pairs(
     path = Path(path)
     if path.exists() and not overwrite:
         raise DataError(f"{path} exists; pass overwrite=True to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
     count = 0
-    with h5py.File(tmp, "w") as handle:
-        handle.attrs["format"] = FORMAT
-        handle.attrs["version"] = VERSION
-        for key, value in (attrs or {}).items():
-            handle.attrs[key] = value
+    with _new_pairs_file(path, attrs) as handle:
         for index, pair in enumerate(pairs):
             _write_group(handle, pair, pair.name or f"pair_{index:07d}")
             count += 1
-    tmp.replace(path)  # a crashed writer never leaves a truncated file under the real name
     return count
 
 
@@ -113,13 +122,8 @@ def concatenate_pairs(
     path = Path(path)
     if path.exists():
         raise DataError(f"{path} exists; remove it first")
-    tmp = path.with_suffix(path.suffix + ".tmp")
     count = 0
-    with h5py.File(tmp, "w") as handle:
-        handle.attrs["format"] = FORMAT
-        handle.attrs["version"] = VERSION
-        for key, value in (attrs or {}).items():
-            handle.attrs[key] = value
+    with _new_pairs_file(path, attrs) as handle:
         for source in sources:
             PairDataset(source).close()  # checks the format and version
             with h5py.File(source, "r") as inputs:
@@ -128,7 +132,6 @@ def concatenate_pairs(
                         raise DataError(f"pair {name!r} of {source} is already in {path}")
                     inputs.copy(inputs[name], handle, name)
                     count += 1
-    tmp.replace(path)
     return count
 
 
