@@ -49,6 +49,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
+from tqdm import tqdm
 
 from ..config import ConfigError
 from ..geometry import normalize_keypoints, symmetric_epipolar_distance
@@ -748,7 +749,5 @@ def _check_generator(path: Path, description: str) -> None:
         raise ConfigError(f"{path} holds pairs rendered with other settings; remove it first")
 
 
-def _progress_bar(total: int, enabled: bool):
-    from tqdm import tqdm
-
+def _progress_bar(total: int, enabled: bool) -> tqdm:
     return tqdm(total=total, desc="rendered scenes", unit="scene", disable=not enabled)
