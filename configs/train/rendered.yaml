@@ -1,5 +1,6 @@
-# The shipped scnet-small weights, stage 2: fine-tune the weights pre-trained on generated
-# pairs (configs/train/small_synthetic.yaml) on rendered scenes with real SIFT matching:
+# Stage 2 after configs/train/small_synthetic.yaml: fine-tune the shipped weights (pre-trained on
+# generated pairs) on rendered scenes with real SIFT matching (measured in the README's model
+# card; not shipped, as it lost to the shipped weights on Strecha with mutual-NN matches):
 #   nice -n 5 python pipelines/train_rendered.py configs/train/rendered.yaml \
 #       --out outputs/train_rendered --textures PHOTOS_DIR [--textures ...] \
 #       --install scnet_sfm/model/weights/scnet-small.safetensors
@@ -23,7 +24,7 @@ data:
       clustered_fraction: [0.0, 0.3]
 batch_size: 8
 val_batch_size: 16
-# About an hour on two CPU threads (about 0.7 s a step, plus the validations).
+# 45 min on two CPU threads (about 0.6 s a step, plus 8 validations of 325 pairs).
 steps: 4000
 # Twice the pre-training rate: the new data should move the weights within one short run.
 lr: 2.0e-4
