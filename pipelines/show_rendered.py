@@ -16,7 +16,6 @@ import click
 import cv2
 import numpy as np
 
-from scnet_sfm.config import from_mapping, load_yaml
 from scnet_sfm.data.rendered import (
     WRONG_MATCH_DISTANCE,
     RenderOptions,
@@ -56,9 +55,7 @@ def labelled_pair(rng, textures, options: RenderOptions, pipeline: SiftPipeline)
 @click.option("--scenes", default=3, show_default=True)
 @click.option("--seed", default=1, show_default=True)
 def main(output, render_config, textures, scenes, seed) -> None:
-    values = load_yaml(render_config)
-    values["texture_dirs"] = [*values.get("texture_dirs", []), *textures]
-    options = from_mapping(RenderOptions, values)
+    options = RenderOptions.from_config(render_config, textures)
     textures = load_textures(options)
     rows = []
     for index in range(scenes):

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import click
 
-from scnet_sfm.config import ConfigError, from_mapping, load_yaml
+from scnet_sfm.config import ConfigError
 from scnet_sfm.data.dataset import DataError, concatenate_pairs, read_file_attrs, write_synthetic
 from scnet_sfm.data.rendered import RenderOptions, write_rendered
 from scnet_sfm.model.weights import WeightsError, load_weights
@@ -131,9 +131,7 @@ def main(
         config = TrainConfig.from_yaml(config_path, list(overrides))
         if config.init_weights is None:
             raise ConfigError("the config names no init_weights to fine-tune")
-        values = load_yaml(render_config)
-        values["texture_dirs"] = [*values.get("texture_dirs", []), *map(str, textures)]
-        options = from_mapping(RenderOptions, values)
+        options = RenderOptions.from_config(render_config, textures)
         scenes = {"train": train_scenes, "val": val_scenes}
         files = render_splits(data_dir, options, scenes, workers)
         train_file = training_file(out, files["train"], config, synthetic_pairs)

@@ -477,12 +477,9 @@ def dataset_render(
     output, scenes, first_scene, seed, config_path, textures, workers, chunk_scenes, overrides
 ) -> None:
     """Render textured scenes, match them with pycolmap SIFT and label the matches."""
-    from .config import apply_overrides, from_mapping, load_yaml
     from .data.rendered import RenderOptions, write_rendered
 
-    values = apply_overrides(load_yaml(config_path) if config_path else {}, list(overrides))
-    values["texture_dirs"] = [*values.get("texture_dirs", []), *map(str, textures)]
-    options = from_mapping(RenderOptions, values)
+    options = RenderOptions.from_config(config_path, textures, list(overrides))
     scene_range = range(first_scene, first_scene + scenes)
     path, count = write_rendered(
         output, scene_range, options, seed, workers, chunk_scenes, progress=True

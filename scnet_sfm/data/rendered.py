@@ -51,7 +51,7 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from ..config import ConfigError
+from ..config import ConfigError, apply_overrides, from_mapping, load_yaml
 from ..geometry import normalize_keypoints, symmetric_epipolar_distance
 from ..geometry_math import essential_from_pose, rotation_from_axis_angle
 from ..mapping import ExtractionOptions, MatchingOptions
@@ -129,6 +129,16 @@ class RenderOptions:
     unknown_focal_fraction: float = 0.25
     max_transfer_px: float = 4.0
     min_matches: int = 16
+
+    @classmethod
+    def from_config(
+        cls, path: str | Path | None, texture_dirs=(), overrides: list[str] | None = None
+    ) -> RenderOptions:
+        """Options from a YAML file (None: the defaults) with ``key=value`` overrides, and
+        ``texture_dirs`` added to the file's; unknown keys are rejected."""
+        values = apply_overrides(load_yaml(path) if path else {}, list(overrides or []))
+        values["texture_dirs"] = [*values.get("texture_dirs", []), *map(str, texture_dirs)]
+        return from_mapping(cls, values)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "texture_dirs", tuple(str(d) for d in self.texture_dirs))
