@@ -27,6 +27,10 @@ USER_ERRORS: tuple[type[Exception], ...] = (
 )
 
 
+# scnet_sfm.device.DEVICES, spelled out so that --help does not import torch.
+_DEVICE_CHOICE = click.Choice(["auto", "cpu", "cuda"])
+
+
 def user_errors(command):
     """Turn the errors a user can act on into one line on stderr and exit code 1."""
 
@@ -66,9 +70,7 @@ def model_info(preset: str, weights: str | None) -> None:
 @click.option(
     "--weights", type=click.Path(path_type=Path), help="SC-Net weights (default: shipped)"
 )
-@click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
-)
+@click.option("--device", type=_DEVICE_CHOICE, default="auto", show_default=True)
 @click.option(
     "--batch-size", default=16, show_default=True, help="pairs per forward pass and transaction"
 )
@@ -178,9 +180,7 @@ def verify(
     type=click.Path(path_type=Path),
     help="also sweep SC-Net's logit threshold on the raw matches (F-score curve)",
 )
-@click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
-)
+@click.option("--device", type=_DEVICE_CHOICE, default="auto", show_default=True)
 @click.option(
     "--label-threshold", default=4.0, show_default=True, help="GT-inlier Sampson distance, px"
 )
@@ -224,7 +224,6 @@ def evaluate(
 
 
 _MAPPER_CHOICE = click.Choice(["incremental", "global"])
-_DEVICE_CHOICE = click.Choice(["auto", "cpu", "cuda"])
 
 
 @main.command()

@@ -6,6 +6,15 @@ import torch
 
 from .config import ConfigError
 
+# The device names options accept, for SC-Net (torch) and for pycolmap's SIFT alike.
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def check_device_name(name: str) -> None:
+    """ConfigError unless ``name`` is one of DEVICES."""
+    if name not in DEVICES:
+        raise ConfigError(f"device must be one of {DEVICES}, got {name!r}")
+
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     """``auto``: CUDA when available, else CPU; ``cuda``: ``cuda:<local_rank>`` (a torchrun

@@ -36,6 +36,7 @@ import pycolmap
 from . import colmap_io
 from .colmap_io import DatabaseError
 from .config import ConfigError, from_mapping, load_yaml
+from .device import check_device_name
 from .model.weights import WeightsError, default_weights_path
 from .verify import VerifyOptions, VerifyReport, verify_database
 
@@ -48,7 +49,6 @@ SPARSE_DIR = "sparse"
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm")
 MATCHERS = ("exhaustive", "sequential")
 MAPPERS = ("incremental", "global")
-DEVICES = ("auto", "cpu", "cuda")
 _MODEL_FILES = ("cameras", "images", "points3D")
 _MATCH_FUNCTIONS = {
     "exhaustive": pycolmap.match_exhaustive,
@@ -100,7 +100,7 @@ class ExtractionOptions:
                 f"({_camera_params_info(self.camera_model)}), got {len(self.camera_params)}"
             )
         _check_positive(self, "max_image_size", "max_num_features")
-        _check_device(self.device)
+        check_device_name(self.device)
 
     def camera_mode(self) -> pycolmap.CameraMode:
         return pycolmap.CameraMode.SINGLE if self.single_camera else pycolmap.CameraMode.AUTO
@@ -152,7 +152,7 @@ class MatchingOptions:
         if not 0 < self.max_ratio <= 1:
             raise ConfigError(f"max_ratio must be in (0, 1], got {self.max_ratio}")
         _check_positive(self, "max_num_matches", "overlap")
-        _check_device(self.device)
+        check_device_name(self.device)
 
     def matching_options(self) -> pycolmap.FeatureMatchingOptions:
         options = pycolmap.FeatureMatchingOptions()
@@ -659,11 +659,6 @@ def _check_positive(options: object, *names: str) -> None:
     for name in names:
         if getattr(options, name) < 1:
             raise ConfigError(f"{name} must be at least 1, got {getattr(options, name)}")
-
-
-def _check_device(device: str) -> None:
-    if device not in DEVICES:
-        raise ConfigError(f"device must be one of {DEVICES}, got {device!r}")
 
 
 def _device(name: str) -> pycolmap.Device:

@@ -32,7 +32,7 @@ import torch
 from . import colmap_io
 from .colmap_io import ColmapDatabase, DatabaseError, ImagePair
 from .config import from_mapping
-from .device import resolve_device
+from .device import check_device_name, resolve_device
 from .geometry import (
     GeometryOptions,
     consistent_matches,
@@ -100,8 +100,7 @@ class VerifyOptions:
             raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
         if self.num_threads < 0:
             raise ValueError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        check_device_name(self.device)
 
 
 @dataclass
