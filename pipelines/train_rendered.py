@@ -31,7 +31,7 @@ from pathlib import Path
 import click
 
 from scnet_sfm.config import ConfigError
-from scnet_sfm.data.dataset import DataError, concatenate_pairs, read_file_attrs, write_synthetic
+from scnet_sfm.data.dataset import DataError, concatenate_pairs, read_file_attrs, synthetic_file
 from scnet_sfm.data.rendered import RenderOptions, write_rendered
 from scnet_sfm.model.weights import WeightsError, load_weights
 from scnet_sfm.train import (
@@ -63,10 +63,10 @@ def training_file(out: Path, rendered: Path, config: TrainConfig, synthetic_pair
     """The rendered pairs plus generated ones in one file (the rendered file alone for 0)."""
     if synthetic_pairs == 0:
         return rendered
-    synthetic = out / "data" / "synthetic.h5"
     seed = config.seed + SYNTHETIC_SEED_OFFSET
-    if not synthetic.exists():
-        write_synthetic(synthetic, synthetic_pairs, config.data.synthetic.pairs, seed)
+    synthetic = synthetic_file(
+        out / "data" / "synthetic.h5", synthetic_pairs, config.data.synthetic.pairs, seed
+    )
     mix = out / "data" / "train_mix.h5"
     generator = json.dumps(
         {

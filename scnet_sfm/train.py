@@ -64,9 +64,7 @@ from .data.dataset import (
     PairBatch,
     PairDataset,
     collate_pairs,
-    read_file_attrs,
-    synthetic_generator_description,
-    write_synthetic,
+    synthetic_file,
 )
 from .data.synthetic import SyntheticDatasetOptions
 from .device import resolve_device
@@ -346,13 +344,7 @@ def split_path(config: TrainConfig, paths: RunPaths, split: str) -> Path:
     synthetic = config.data.synthetic
     count = synthetic.train_pairs if split == "train" else synthetic.val_pairs
     seed = config.seed if split == "train" else config.seed + 1  # held apart from train
-    path = paths.data(split)
-    expected = synthetic_generator_description(count, synthetic.pairs, seed)
-    if path.exists():
-        if read_file_attrs(path).get("generator") != expected:
-            raise DataError(f"{path} was generated with other settings; remove it to regenerate")
-        return path
-    return write_synthetic(path, count, synthetic.pairs, seed)
+    return synthetic_file(paths.data(split), count, synthetic.pairs, seed)
 
 
 def describe_data(config: TrainConfig) -> str:

@@ -22,6 +22,7 @@ from scnet_sfm.data.dataset import (
     PairRecord,
     PairSample,
     collate_pairs,
+    synthetic_file,
     write_pairs,
     write_synthetic,
 )
@@ -137,6 +138,16 @@ def sample(index: int, n: int) -> PairSample:
     return PairSample(
         index, torch.rand(n, 4), torch.rand(n), torch.eye(3), torch.eye(3), torch.ones(3)
     )
+
+
+def test_synthetic_file_is_kept_with_its_settings_and_refused_with_others(tmp_path):
+    options = SyntheticDatasetOptions(num_correspondences=(50, 80))
+    path = synthetic_file(tmp_path / "s.h5", 2, options, seed=3)
+    made = path.stat().st_mtime_ns
+    assert synthetic_file(path, 2, options, seed=3) == path
+    assert path.stat().st_mtime_ns == made  # kept, not written again
+    with pytest.raises(DataError, match="other settings"):
+        synthetic_file(path, 2, options, seed=4)
 
 
 def test_collate_pads_with_a_mask():

@@ -185,6 +185,20 @@ def write_synthetic(
     return Path(path)
 
 
+def synthetic_file(
+    path: str | Path, num_pairs: int, options: SyntheticDatasetOptions, seed: int
+) -> Path:
+    """The pairs file of write_synthetic at ``path``: kept if it was made with these settings,
+    made if missing, a DataError if it holds other settings."""
+    path = Path(path)
+    if not path.exists():
+        return write_synthetic(path, num_pairs, options, seed)
+    expected = synthetic_generator_description(num_pairs, options, seed)
+    if read_file_attrs(path).get("generator") != expected:
+        raise DataError(f"{path} was generated with other settings; remove it to regenerate")
+    return path
+
+
 def synthetic_generator_description(
     num_pairs: int, options: SyntheticDatasetOptions, seed: int
 ) -> str:
