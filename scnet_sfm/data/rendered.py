@@ -312,9 +312,13 @@ def _box(rng, textures, options: RenderOptions, depth: float, half_view: float) 
     return faces
 
 
-def _intrinsics(width: int, height: int, fov: float) -> np.ndarray:
-    focal = width / 2 / math.tan(fov / 2)
+def _pinhole(focal: float, width: int, height: int) -> np.ndarray:
+    """K with the principal point at the image centre, as COLMAP initializes cameras."""
     return np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+
+
+def _intrinsics(width: int, height: int, fov: float) -> np.ndarray:
+    return _pinhole(width / 2 / math.tan(fov / 2), width, height)
 
 
 def _look_at(center: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.ndarray, np.ndarray]:
@@ -558,8 +562,7 @@ def _camera(K: np.ndarray, width: int, height: int) -> pycolmap.Camera:
 
 
 def _guessed_intrinsics(width: int, height: int) -> np.ndarray:
-    focal = 1.2 * max(width, height)  # COLMAP's guess for images without a focal length
-    return np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    return _pinhole(1.2 * max(width, height), width, height)  # COLMAP's guess without EXIF
 
 
 def label_matches(x1, x2, view1: View, view2: View, renderings, options: RenderOptions):
