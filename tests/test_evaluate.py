@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import shutil
@@ -12,6 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import load_pipeline
 
 from scnet_sfm import colmap_io
 from scnet_sfm import evaluate as ev
@@ -367,12 +367,7 @@ def test_cli_evaluate_sweeps_logits_with_weights(scene, random_weights, tmp_path
 
 @pytest.fixture(scope="module")
 def benchmark():
-    spec = importlib.util.spec_from_file_location(
-        "benchmark_strecha", Path(__file__).parents[1] / "pipelines" / "benchmark_strecha.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_pipeline("benchmark_strecha")
 
 
 def test_benchmark_methods_write_evaluable_geometries(benchmark, scene, random_weights, tmp_path):

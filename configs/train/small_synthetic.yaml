@@ -1,6 +1,7 @@
-# The shipped scnet-small weights: the small preset on generated pairs, about 40 minutes on one
+# Stage 1 of the shipped scnet-small weights: the small preset on generated pairs, about 40 minutes on one
 # CPU thread (3000 steps at about 0.8 s, batch 8, N <= 1000, plus 12 validations of 256 pairs).
-#   nice -n 10 python pipelines/train_small.py OUTPUT_DIR --install PATH.safetensors
+#   nice -n 10 python pipelines/train_small.py OUTPUT_DIR configs/train/small_synthetic.yaml \
+#       configs/train/small_hard_synthetic.yaml --install PATH.safetensors
 model: small
 data:
   train: synthetic
