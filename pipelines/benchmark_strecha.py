@@ -134,14 +134,6 @@ def _match(features: Path, path: Path, max_ratio: float, options: BenchmarkOptio
 # --------------------------------------------------------------------------- methods
 
 
-def verify_colmap(path: Path, options: BenchmarkOptions) -> None:
-    verifier = pycolmap.GeometricVerifierOptions()
-    verifier.num_threads = options.num_threads
-    pycolmap.geometric_verification(
-        path, verifier_options=verifier, two_view_geometry_options=options.geometry.to_pycolmap()
-    )
-
-
 def verify_magsac(path: Path, options: BenchmarkOptions, model: str) -> None:
     """OpenCV USAC MAGSAC++ on every pair; geometries written through colmap_io."""
     cv2.setNumThreads(options.num_threads)
@@ -228,7 +220,9 @@ def verify_scnet(path: Path, options: BenchmarkOptions, mode: str, logits: dict 
 def methods(options: BenchmarkOptions, logits: dict) -> dict[str, Callable[[Path], None]]:
     """Verifiers by name; the SC-Net ones only with weights (the hybrid run keeps logits)."""
     table = {
-        "colmap": lambda p: verify_colmap(p, options),
+        "colmap": lambda p: colmap_io.colmap_verification(
+            p, options.geometry.to_pycolmap(), options.num_threads
+        ),
         "magsac-F": lambda p: verify_magsac(p, options, "F"),
         "magsac-E": lambda p: verify_magsac(p, options, "E"),
     }

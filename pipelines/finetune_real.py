@@ -41,7 +41,6 @@ from itertools import chain
 from pathlib import Path
 
 import click
-import pycolmap
 
 from scnet_sfm import colmap_io
 from scnet_sfm.config import ConfigError
@@ -154,13 +153,7 @@ def matched_copy(features: Path, path: Path, matching: MatchingOptions) -> None:
 def colmap_verified_copy(features: Path, path: Path, threads: int) -> None:
     """COLMAP's default chain: ratio-test matching, then its geometric verification."""
     matched_copy(features, path, MatchingOptions(device="cpu", num_threads=threads))
-    verifier = pycolmap.GeometricVerifierOptions()
-    verifier.num_threads = threads
-    pycolmap.geometric_verification(
-        path,
-        verifier_options=verifier,
-        two_view_geometry_options=GeometryOptions().to_pycolmap(),
-    )
+    colmap_io.colmap_verification(path, GeometryOptions().to_pycolmap(), threads)
 
 
 def pseudo_ground_truth(scene: Scene, root: Path, threads: int, max_pairs: int | None):

@@ -311,6 +311,21 @@ def _sqlite_copy(src: Path, dst: Path) -> None:
 # --------------------------------------------------------------------------- journal
 
 
+def colmap_verification(
+    path: str | os.PathLike[str],
+    two_view_options: pycolmap.TwoViewGeometryOptions,
+    num_threads: int,
+) -> None:
+    """COLMAP's own geometric verification of every matched pair of ``path``, in place: the
+    baseline scnet-sfm is measured against (``GeometryOptions.to_pycolmap()`` gives the same
+    estimation options ``verify`` uses)."""
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = num_threads
+    pycolmap.geometric_verification(
+        Path(path), verifier_options=verifier, two_view_geometry_options=two_view_options
+    )
+
+
 def journal_path(db_path: str | os.PathLike[str]) -> Path:
     """The resume journal that belongs to a database: ``<db_path>.scnet-sfm.jsonl``."""
     return Path(f"{db_path}{JOURNAL_SUFFIX}")

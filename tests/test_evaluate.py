@@ -408,3 +408,32 @@ def test_benchmark_replaces_the_readme_table(benchmark, tmp_path):
     assert readme.read_text() == (
         f"intro\n{benchmark.README_START}\n| new |\n{benchmark.README_END}\nrest\n"
     )
+
+
+def test_compare_weights_scores_colmap_and_each_weights_on_both_variants(
+    scene, random_weights, tiny_weights, tmp_path
+):
+    folder = tmp_path / "scenes" / "synthetic"
+    (folder / "sparse").mkdir(parents=True)
+    shutil.copytree(scene["model"], folder / "sparse" / "0")
+    for name in ("raw.db", "colmap.db"):
+        colmap_io.copy_database(scene["db"], folder / name)
+    with ColmapDatabase(folder / "raw.db") as db:  # raw matches only, as pipelines build it
+        db.write_geometries([(p.image_id1, p.image_id2, None) for p in db.raw_pairs()])
+    compare = load_pipeline("compare_weights")
+    output = tmp_path / "table.md"
+    args = [str(folder), "--weights", str(random_weights), "--weights", str(tiny_weights)]
+    args += ["--work", str(tmp_path / "work"), "--output", str(output), "--device", "cpu"]
+    result = CliRunner().invoke(compare.main, args)
+    assert result.exit_code == 0, result.output
+    rows = [line for line in output.read_text().splitlines() if line.startswith("| synthetic")]
+    methods = ["colmap", random_weights.stem, tiny_weights.stem]
+    assert [row.split(" | ")[1:3] for row in rows] == [
+        [variant, method] for variant in ("mnn", "ratio") for method in methods
+    ]
+    colmap_rows = [row for row in rows if row.split(" | ")[2] == "colmap"]
+    assert all("| 15 (15) | 15 | 0 |" in row for row in colmap_rows)  # verified all, none bad
+
+    (folder / "raw.db").unlink()
+    missing = CliRunner().invoke(compare.main, args)
+    assert missing.exit_code == 1 and "raw.db not found" in missing.output
