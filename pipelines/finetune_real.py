@@ -1,7 +1,8 @@
 """Fine-tune SC-Net weights on real SIFT matches labelled by COLMAP's own reconstructions.
 
     nice -n 10 python pipelines/finetune_real.py configs/train/finetune_real.yaml \
-        --out outputs/finetune_real
+        --out outputs/finetune_real --sacre-coeur DATA/sacre_coeur/images \
+        --phototourism DATA/photos/phototourism/images --freiburg DATA/photos/freiburg/images
 
 Per scene (Sacre Coeur; each Photo Tourism landmark with at least ``--min-images`` photos;
 the Freiburg frames), under ``OUT/scenes/<scene>/``:
@@ -248,21 +249,18 @@ def write_mix(path: Path, real: list[Path], repeat: int, config: TrainConfig) ->
 @click.option(
     "--sacre-coeur",
     type=click.Path(file_okay=False, exists=True, path_type=Path),
-    default=Path("/work/shared/data/sacre_coeur/images"),
-    show_default=True,
+    required=True,
 )
 @click.option(
     "--phototourism",
     type=click.Path(file_okay=False, exists=True, path_type=Path),
-    default=Path("/work/shared/data/photos/phototourism/images"),
-    show_default=True,
+    required=True,
     help="photos of several landmarks, named <landmark>_<id>_<id>.jpg",
 )
 @click.option(
     "--freiburg",
     type=click.Path(file_okay=False, exists=True, path_type=Path),
-    default=Path("/work/shared/data/photos/freiburg/images"),
-    show_default=True,
+    required=True,
     help="frames of one camera",
 )
 @click.option("--min-images", default=3, show_default=True, help="smallest landmark kept")

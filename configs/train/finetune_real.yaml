@@ -1,6 +1,7 @@
 # Fine-tune the shipped scnet-small weights on real SIFT matches labelled by COLMAP models:
 #   nice -n 10 python pipelines/finetune_real.py configs/train/finetune_real.yaml \
-#       --out outputs/finetune_real
+#       --out outputs/finetune_real --sacre-coeur DATA/sacre_coeur/images \
+#       --phototourism DATA/photos/phototourism/images --freiburg DATA/photos/freiburg/images
 # The pipeline sets data.train (its mix of real and generated pairs) and data.val (the
 # held-apart real scene); run alone with scnet-sfm train, this fine-tunes on generated pairs.
 model: small
