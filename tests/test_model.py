@@ -1,11 +1,19 @@
 """SC-Net model, loss and weights: shapes, invariances, gradients, learning, persistence."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from scnet_sfm.config import ConfigError
-from scnet_sfm.data.synthetic import SyntheticPairOptions, random_batch, random_pair
+from scnet_sfm.data.synthetic import (
+    SyntheticDatasetOptions,
+    SyntheticPairOptions,
+    random_batch,
+    random_pair,
+    sample_pair_options,
+)
 from scnet_sfm.model import SCNet, SCNetConfig, weighted_eight_point
 from scnet_sfm.model.loss import LossConfig, scnet_loss
 from scnet_sfm.model.weights import WeightsError, load_weights, save_weights
@@ -126,6 +134,35 @@ def test_weighted_eight_point_recovers_known_essential():
     truth = pair.E / np.linalg.norm(pair.E)
     error = min(np.linalg.norm(estimate - truth), np.linalg.norm(estimate + truth))
     assert error < 1e-3
+
+
+def test_guessed_focal_pairs_are_what_verify_sees_without_exif():
+    options = SyntheticPairOptions(
+        num_correspondences=400, inlier_ratio=(0.5, 0.5), noise=0.0, field_of_view=0.8
+    )
+    calibrated = random_pair(np.random.default_rng(6), options)
+    guessed = random_pair(np.random.default_rng(6), replace(options, guessed_focal=True))
+    # The same scene and labels; coordinates scaled by f / (1.2 * image size) = 1 / (2.4 * fov).
+    np.testing.assert_array_equal(guessed.distances, calibrated.distances)
+    np.testing.assert_allclose(guessed.corr, calibrated.corr / (2.4 * 0.8), rtol=1e-6)
+    # E is the epipolar matrix of the guessed coordinates (the calibrated one no longer fits).
+    inliers = guessed.distances < 1e-10
+    x1 = np.c_[guessed.corr[inliers, :2], np.ones(inliers.sum())]
+    x2 = np.c_[guessed.corr[inliers, 2:], np.ones(inliers.sum())]
+    assert np.abs(np.sum(x2 * (x1 @ guessed.E.T), axis=1)).max() < 1e-6
+    assert np.abs(np.sum(x2 * (x1 @ calibrated.E.T), axis=1)).max() > 1e-3
+
+
+def test_unknown_focal_fraction_draws_guessed_pairs():
+    def draws(fraction: float) -> list[SyntheticPairOptions]:
+        rng = np.random.default_rng(0)
+        ranges = SyntheticDatasetOptions(unknown_focal_fraction=fraction)
+        return [sample_pair_options(rng, ranges) for _ in range(200)]
+
+    assert not any(o.guessed_focal for o in draws(0.0))
+    assert 0.3 < np.mean([o.guessed_focal for o in draws(0.5)]) < 0.7
+    with pytest.raises(ConfigError, match="unknown_focal_fraction"):
+        SyntheticDatasetOptions(unknown_focal_fraction=1.5)
 
 
 def test_weighted_eight_point_runs_in_fp32_under_autocast():

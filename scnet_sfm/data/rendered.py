@@ -53,7 +53,12 @@ from tqdm import tqdm
 
 from ..config import ConfigError, apply_overrides, from_mapping, load_yaml
 from ..geometry import normalize_keypoints, symmetric_epipolar_distance
-from ..geometry_math import essential_from_pose, rotation_from_axis_angle
+from ..geometry_math import (
+    COLMAP_FOCAL_GUESS,
+    essential_from_pose,
+    essential_in_intrinsics,
+    rotation_from_axis_angle,
+)
 from ..mapping import ExtractionOptions, MatchingOptions
 from .dataset import PairDataset, PairRecord, concatenate_pairs, read_file_attrs, write_pairs
 
@@ -562,7 +567,7 @@ def _camera(K: np.ndarray, width: int, height: int) -> pycolmap.Camera:
 
 
 def _guessed_intrinsics(width: int, height: int) -> np.ndarray:
-    return _pinhole(1.2 * max(width, height), width, height)  # COLMAP's guess without EXIF
+    return _pinhole(COLMAP_FOCAL_GUESS * max(width, height), width, height)
 
 
 def label_matches(x1, x2, view1: View, view2: View, renderings, options: RenderOptions):
@@ -598,10 +603,7 @@ def pair_record(rng, views, renderings, features, pipeline: SiftPipeline, name: 
         inputs = (views[0].K, views[1].K)
     else:
         inputs = (_guessed_intrinsics(width, height),) * 2
-        # The matrix the 8-point algorithm sees in the guessed coordinates.
-        essential = (np.linalg.inv(views[1].K) @ inputs[1]).T @ essential
-        essential = essential @ (np.linalg.inv(views[0].K) @ inputs[0])
-        essential /= np.linalg.norm(essential)
+        essential = essential_in_intrinsics(essential, views[0].K, views[1].K, *inputs)
     corr = np.c_[
         normalize_keypoints(_camera(inputs[0], width, height), x1),
         normalize_keypoints(_camera(inputs[1], width, height), x2),

@@ -27,7 +27,12 @@ import numpy as np
 
 from ..config import ConfigError
 from ..geometry import symmetric_epipolar_distance
-from ..geometry_math import essential_from_pose, rotation_from_axis_angle
+from ..geometry_math import (
+    COLMAP_FOCAL_GUESS,
+    essential_from_pose,
+    essential_in_intrinsics,
+    rotation_from_axis_angle,
+)
 
 # Pose draws before giving up on a scene whose views barely overlap (never reached in practice:
 # even a 0.3 field of view at 30 degrees of rotation keeps a few percent of points visible).
@@ -54,6 +59,9 @@ class SyntheticPairOptions:
         clustered_fraction: share of the outliers in a blob-to-blob cluster.
         near_epipolar_offset_px: (min, max) distance of a look-alike from its epipolar line.
         repeat_period_px: (min, max) length of the repeated texture's constant offset.
+        guessed_focal: normalize with COLMAP's focal guess (1.2 * ``image_size_px``) instead of
+            the true focal length, as ``verify`` must for photos without EXIF; the labels stay
+            those of the true geometry and ``E`` is the matrix in the guessed coordinates.
     """
 
     num_correspondences: int = 1000
@@ -68,6 +76,7 @@ class SyntheticPairOptions:
     clustered_fraction: float = 0.0
     near_epipolar_offset_px: tuple[float, float] = (2.0, 20.0)
     repeat_period_px: tuple[float, float] = (15.0, 80.0)
+    guessed_focal: bool = False
 
     def __post_init__(self) -> None:
         structured = (
@@ -106,6 +115,8 @@ class SyntheticDatasetOptions:
             independently and the remaining outliers are uniform.
         near_epipolar_offset_px: look-alike distance from the line, as in SyntheticPairOptions.
         repeat_period_px: repeated texture offset, as in SyntheticPairOptions.
+        unknown_focal_fraction: share of pairs normalized with COLMAP's focal guess
+            (``SyntheticPairOptions.guessed_focal``).
     """
 
     num_correspondences: tuple[int, int] = (200, 2000)
@@ -120,8 +131,13 @@ class SyntheticDatasetOptions:
     clustered_fraction: tuple[float, float] = (0.0, 0.3)
     near_epipolar_offset_px: tuple[float, float] = (2.0, 20.0)
     repeat_period_px: tuple[float, float] = (15.0, 80.0)
+    unknown_focal_fraction: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.unknown_focal_fraction <= 1:
+            raise ConfigError(
+                f"unknown_focal_fraction must be in [0, 1], got {self.unknown_focal_fraction}"
+            )
         for name in ("num_correspondences", "inlier_ratio", "field_of_view", "noise_px"):
             low, high = getattr(self, name)
             if not 0 < low <= high:
@@ -174,6 +190,10 @@ def sample_pair_options(
         clustered_fraction=rng.uniform(*ranges.clustered_fraction),
         near_epipolar_offset_px=ranges.near_epipolar_offset_px,
         repeat_period_px=ranges.repeat_period_px,
+        # Drawn last, and only when asked for, so that earlier settings keep their pairs.
+        guessed_focal=bool(
+            ranges.unknown_focal_fraction and rng.random() < ranges.unknown_focal_fraction
+        ),
     )
 
 
@@ -215,8 +235,20 @@ def random_pair(rng: np.random.Generator, options: SyntheticPairOptions) -> Synt
     corr = np.vstack(parts)
     corr = corr[rng.permutation(len(corr))]
     distances = symmetric_epipolar_distance(essential, corr[:, :2], corr[:, 2:])
+    if options.guessed_focal:
+        corr, essential = _in_guessed_coordinates(corr, essential, options)
     return SyntheticPair(
         corr.astype(np.float32), distances.astype(np.float32), essential, rotation, translation
+    )
+
+
+def _in_guessed_coordinates(corr: np.ndarray, essential: np.ndarray, options):
+    """(corr, E) normalized with COLMAP's focal guess instead of the true focal length."""
+    guess = COLMAP_FOCAL_GUESS * options.image_size_px
+    true, used = np.diag([options.focal_px, options.focal_px, 1.0]), np.diag([guess, guess, 1.0])
+    return (
+        corr * (options.focal_px / guess),
+        essential_in_intrinsics(essential, true, true, used, used),
     )
 
 
