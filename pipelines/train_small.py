@@ -1,8 +1,11 @@
-"""Train the shipped scnet-small weights in stages, then optionally install them into the package.
+"""Train scnet-small weights in stages, then optionally install them into the package.
 
     nice -n 10 python pipelines/train_small.py outputs/train_small \
-        configs/train/small_synthetic.yaml configs/train/small_hard_synthetic.yaml \
+        configs/train/small_synthetic.yaml [configs/train/small_unknown_focal.yaml ...] \
         --install scnet_sfm/model/weights/scnet-small.safetensors
+
+The shipped weights are stage 1 alone (``small_synthetic.yaml``); the stage-2 configs are
+candidates measured in the README's model card.
 
 Stage i trains into ``OUTPUT_DIR/<i>-<config name>``; every stage after the first starts from
 the final weights of the stage before it (its ``init_weights`` is replaced by them), so the

@@ -1,8 +1,9 @@
-# Stage 2 of the shipped scnet-small weights: continue from stage 1
+# A stage-2 candidate (measured, not shipped: README, model card): continue from stage 1
 # (configs/train/small_synthetic.yaml) on harder generated pairs, closer to mutual-nearest-
 # neighbour SIFT matching of large images: up to 4000 correspondences with as few as 2 %
-# inliers (stage 1: 200-2000, from 5 %). About 70 minutes on two CPU threads (0.8 s a step).
-#   nice -n 10 scnet-sfm train configs/train/small_hard_synthetic.yaml OUTPUT_DIR
+# inliers (stage 1: 200-2000, from 5 %). About 70 minutes on two CPU threads (0.9 s a step).
+#   nice -n 10 python pipelines/train_small.py OUTPUT_DIR configs/train/small_synthetic.yaml \
+#       configs/train/small_hard_synthetic.yaml
 model: small
 init_weights: scnet_sfm/model/weights/scnet-small.safetensors
 data:

@@ -1,8 +1,8 @@
-# Stage 1 of the shipped scnet-small weights: the small preset on generated pairs, about 40
-# minutes on one CPU thread (3000 steps at about 0.8 s, batch 8, N <= 1000, plus 12 validations
-# of 256 pairs). Stage 2: configs/train/small_hard_synthetic.yaml.
+# The shipped scnet-small weights: the small preset on generated pairs, about 40 minutes on one
+# CPU thread (3000 steps at about 0.8 s, batch 8, N <= 1000, plus 12 validations of 256 pairs).
+# Stage-2 candidates that continue from it: small_unknown_focal.yaml, small_hard_synthetic.yaml.
 #   nice -n 10 python pipelines/train_small.py OUTPUT_DIR configs/train/small_synthetic.yaml \
-#       configs/train/small_hard_synthetic.yaml --install PATH.safetensors
+#       [STAGE_2.yaml ...] --install PATH.safetensors
 model: small
 data:
   train: synthetic

@@ -1,8 +1,8 @@
-# Stage 2 of the shipped scnet-small weights: continue from stage 1
+# A stage-2 candidate (measured, not shipped: README, model card): continue from stage 1
 # (configs/train/small_synthetic.yaml) on the same kind of generated pairs, half of them
 # normalized with COLMAP's focal guess (1.2 x the longer image side) instead of the true focal
 # length: what verify sees for photos without EXIF (every scene of the README's benchmarks).
-# About 35 minutes on two CPU threads.
+# 31 minutes on two CPU threads.
 #   nice -n 10 python pipelines/train_small.py OUTPUT_DIR configs/train/small_synthetic.yaml \
 #       configs/train/small_unknown_focal.yaml --install PATH.safetensors
 model: small
