@@ -40,7 +40,7 @@ import pycolmap
 from scnet_sfm import colmap_io
 from scnet_sfm import evaluate as ev
 from scnet_sfm.colmap_io import ColmapDatabase
-from scnet_sfm.device import resolve_device
+from scnet_sfm.device import DEVICES, resolve_device
 from scnet_sfm.geometry import GeometryOptions, normalize_keypoints
 from scnet_sfm.model.weights import WeightsError, default_weights_path
 from scnet_sfm.verify import VerifyOptions, verify_database
@@ -410,7 +410,7 @@ def resolve_weights(weights: Path | None) -> Path | None:
     type=click.Path(dir_okay=False, path_type=Path),
     help="SC-Net weights (default: the shipped ones)",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option("--device", type=click.Choice(DEVICES), default="auto")
 @click.option("--threads", default=2, show_default=True, help="pycolmap / OpenCV threads")
 @click.option("--scene", "scenes", multiple=True, help="only these scene folders (repeatable)")
 @click.option(

@@ -26,6 +26,7 @@ import click
 from scnet_sfm import colmap_io
 from scnet_sfm import evaluate as ev
 from scnet_sfm.colmap_io import DatabaseError
+from scnet_sfm.device import DEVICES
 from scnet_sfm.geometry import GeometryOptions
 from scnet_sfm.model.weights import WeightsError
 from scnet_sfm.verify import VerifyOptions, verify_database
@@ -111,7 +112,7 @@ def table(rows: list[Row]) -> str:
 @click.option("--work", type=click.Path(file_okay=False, path_type=Path), required=True)
 @click.option("--output", type=click.Path(dir_okay=False, path_type=Path), default=None)
 @click.option("--threads", default=2, show_default=True)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option("--device", type=click.Choice(DEVICES), default="auto")
 def main(scenes, weights, work, output, threads, device) -> None:
     """Compare COLMAP's verification and SC-Net WEIGHTS on reconstructed SCENES."""
     labels = [_label(path) for path in weights]

@@ -242,7 +242,7 @@ def random_pair(rng: np.random.Generator, options: SyntheticPairOptions) -> Synt
     )
 
 
-def _in_guessed_coordinates(corr: np.ndarray, essential: np.ndarray, options):
+def _in_guessed_coordinates(corr: np.ndarray, essential: np.ndarray, options: SyntheticPairOptions):
     """(corr, E) normalized with COLMAP's focal guess instead of the true focal length."""
     guess = COLMAP_FOCAL_GUESS * options.image_size_px
     true, used = np.diag([options.focal_px, options.focal_px, 1.0]), np.diag([guess, guess, 1.0])
