@@ -89,6 +89,12 @@ def model_info(preset: str, weights: str | None) -> None:
 @click.option(
     "--max-error", default=4.0, show_default=True, help="RANSAC error threshold in pixels"
 )
+@click.option(
+    "--max-chance",
+    default=1e-10,
+    show_default=True,
+    help="reject a geometry random matches reach with this probability (1: off)",
+)
 @click.option("--overwrite", is_flag=True, help="re-verify pairs this tool already verified")
 @click.option("--dry-run", is_flag=True, help="report what would be written, write nothing")
 @click.option("--no-backup", is_flag=True, help="do not copy the database before changing it")
@@ -119,6 +125,7 @@ def verify(
     prune_threshold,
     min_inliers,
     max_error,
+    max_chance,
     overwrite,
     dry_run,
     no_backup,
@@ -144,6 +151,7 @@ def verify(
         logit_threshold=logit_threshold,
         prune_threshold=prune_threshold,
         geometry=GeometryOptions(min_num_inliers=min_inliers, max_error_px=max_error),
+        max_chance_probability=max_chance,
         overwrite=overwrite,
         dry_run=dry_run,
         backup=not no_backup,
@@ -333,6 +341,7 @@ def reconstruct(
 @click.option("--prune-threshold", type=float, help="keep cut, hybrid mode  [default: -2]")
 @click.option("--min-inliers", type=int, help="fewer inliers: no geometry  [default: 15]")
 @click.option("--max-error", type=float, help="RANSAC threshold in pixels  [default: 4]")
+@click.option("--max-chance", type=float, help="chance-consensus cut (1: off)  [default: 1e-10]")
 @click.option("--mapper", type=_MAPPER_CHOICE, help="mapper  [default: incremental]")
 @click.option(
     "--multiple-models/--single-model", default=None, help="further models  [default: on]"
@@ -405,6 +414,7 @@ _RUN_FLAG_KEYS = {
     "prune_threshold": "verify.prune_threshold",
     "min_inliers": "verify.geometry.min_num_inliers",
     "max_error": "verify.geometry.max_error_px",
+    "max_chance": "verify.max_chance_probability",
     "mapper": "reconstruct.mapper",
     "multiple_models": "reconstruct.multiple_models",
     "refine_intrinsics": "reconstruct.refine_intrinsics",

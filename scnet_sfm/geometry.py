@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
+from scipy.stats import binom
 
 _CONFIG = pycolmap.TwoViewGeometryConfiguration
 # What COLMAP's estimator returns when it found no usable model.
@@ -235,6 +236,47 @@ def consistent_matches(
     else:
         error = sampson_error(np.asarray(geometry.F), x1, x2)
     return np.nan_to_num(error, nan=np.inf) < max_error_px**2
+
+
+def chance_log10_probability(
+    geometry: pycolmap.TwoViewGeometry,
+    num_matches: int,
+    camera1: pycolmap.Camera,
+    camera2: pycolmap.Camera,
+    max_error_px: float,
+) -> float:
+    """log10 of the probability that random matches alone reach the geometry's inlier count.
+
+    The a-contrario view of verification (as in AC-RANSAC): if the ``num_matches`` matches were
+    random positions in the images, each would land within ``max_error_px`` of the model with
+    probability ``p``, and the inlier count would be Binomial(num_matches, p). A geometry whose
+    inlier count that distribution reaches easily explains nothing. This is what lets every
+    mutual-nearest-neighbour pair of unrelated images pass COLMAP's fixed 15-inlier floor:
+    500 random matches in 640 x 480 images put about 11 inside any epipolar model's band, and
+    RANSAC picks the model that collects the most.
+
+    ``p``: for an epipolar model (F, E), a band around the epipolar line, which is at most the
+    image diagonal ``d`` long; the Sampson error weighs both images alike, so the band's half
+    width in one image is about sqrt(2) * max_error_px: ``p = 2 sqrt(2) e d / (w h)``. For a
+    homography, a disc of radius ``max_error_px`` around the transferred point:
+    ``p = pi e^2 / (w h)``. The larger of the two images' values is used (the conservative one).
+
+    Returns:
+        log10 P(Binomial(num_matches, p) >= number of inliers), <= 0; -inf when it underflows.
+    """
+    inliers = len(geometry.inlier_matches)
+    error = max_error_px
+    areas = [float(camera.width) * float(camera.height) for camera in (camera1, camera2)]
+    if is_homography(geometry):
+        probabilities = [np.pi * error**2 / area for area in areas]
+    else:
+        diagonals = [np.hypot(camera.width, camera.height) for camera in (camera1, camera2)]
+        probabilities = [
+            2 * np.sqrt(2) * error * diagonal / area
+            for diagonal, area in zip(diagonals, areas, strict=True)
+        ]
+    probability = min(max(probabilities), 1.0)
+    return float(binom.logsf(inliers - 1, num_matches, probability) / np.log(10))
 
 
 def is_homography(geometry: pycolmap.TwoViewGeometry) -> bool:

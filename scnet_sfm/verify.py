@@ -11,6 +11,11 @@ Inlier modes:
   and the configuration on those inliers only.
 - ``hybrid``: SC-Net prunes (logit > ``prune_threshold``, a looser cut), pycolmap's robust
   estimator runs on what is kept, so the final inliers agree with one geometric model.
+
+In both modes a geometry is kept only if chance could not have produced it: random matches would
+reach its inlier count with probability below ``max_chance_probability`` (see
+:func:`scnet_sfm.geometry.chance_log10_probability`). COLMAP's own floor is a fixed 15 inliers,
+which hundreds of mutual-nearest-neighbour matches between unrelated images pass.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from .config import from_mapping
 from .device import check_device_name, resolve_device
 from .geometry import (
     GeometryOptions,
+    chance_log10_probability,
     consistent_matches,
     estimate_geometry,
     geometry_from_inliers,
@@ -66,6 +72,10 @@ class VerifyOptions:
         prune_threshold: keep cut of the ``hybrid`` mode; below 0 so that borderline inliers
             reach the robust estimator, which then decides.
         geometry: pycolmap estimation options (COLMAP's defaults: 15 inliers, 4 px).
+        max_chance_probability: a geometry whose inlier count random matches would reach with
+            at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).
+            1e-10 per model leaves about 1e-6 after RANSAC's 10,000 hypotheses; chosen on the
+            held-apart development scenes (README, model card).
         overwrite: re-verify pairs this tool already verified.
         dry_run: score and estimate but write nothing.
         backup: copy the database before changing it in place.
@@ -81,6 +91,7 @@ class VerifyOptions:
     logit_threshold: float = 0.0
     prune_threshold: float = -2.0
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
+    max_chance_probability: float = 1e-10
     overwrite: bool = False
     dry_run: bool = False
     backup: bool = True
@@ -98,6 +109,10 @@ class VerifyOptions:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
+        if not 0 < self.max_chance_probability <= 1:
+            raise ValueError(
+                f"max_chance_probability must be in (0, 1], got {self.max_chance_probability}"
+            )
         if self.num_threads < 0:
             raise ValueError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
         check_device_name(self.device)
@@ -215,7 +230,25 @@ class PairReader:
 def decide_geometry(
     reader: PairReader, item: PairInput, logits: np.ndarray, options: VerifyOptions
 ) -> pycolmap.TwoViewGeometry | None:
-    """Inliers and geometry of one pair, or None when the pair fails (too few inliers).
+    """Inliers and geometry of one pair, or None when the pair fails: too few inliers, or
+    so few for its number of matches that chance explains them (see the module docstring)."""
+    geometry = estimate_pair(reader, item, logits, options)
+    if geometry is None or options.max_chance_probability >= 1:
+        return geometry
+    chance = chance_log10_probability(
+        geometry,
+        int(item.valid.sum()),
+        reader.camera(item.pair.image_id1),
+        reader.camera(item.pair.image_id2),
+        options.geometry.max_error_px,
+    )
+    return geometry if chance < np.log10(options.max_chance_probability) else None
+
+
+def estimate_pair(
+    reader: PairReader, item: PairInput, logits: np.ndarray, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """The pair's geometry by the inlier mode, or None when it has too few inliers.
 
     threshold: pycolmap's estimator on the matches with logit > ``logit_threshold``, written
     with exactly those inliers. hybrid: pycolmap's robust estimator on the matches with

@@ -389,3 +389,62 @@ def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
     )
     geometry = decide_geometry(_Cameras(camera), item, logits[facade], VerifyOptions())
     assert geometry.config == pycolmap.TwoViewGeometryConfiguration.PLANAR
+
+
+def _pair_input(keypoints1, keypoints2):
+    from scnet_sfm.colmap_io import ImagePair
+    from scnet_sfm.verify import PairInput
+
+    count = len(keypoints1)
+    matches = np.repeat(np.arange(count, dtype=np.uint32)[:, None], 2, axis=1)
+    pair = ImagePair(pycolmap.image_pair_to_pair_id(1, 2), 1, 2, matches)
+    return PairInput(
+        pair, np.zeros((count, 4), np.float32), np.ones(count, bool), keypoints1, keypoints2
+    )
+
+
+def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_pair():
+    from scnet_sfm.verify import decide_geometry
+
+    camera = pycolmap.Camera(
+        model="SIMPLE_PINHOLE", width=640, height=480, params=[600.0, 320.0, 240.0]
+    )
+    rng = np.random.default_rng(3)
+    # Unrelated images: 600 mutual-nearest-neighbour matches at random positions. RANSAC
+    # still finds an epipolar model with more than COLMAP's 15 inliers.
+    noise = rng.uniform(0, 1, (600, 4)) * [640, 480, 640, 480]
+    item = _pair_input(noise[:, :2], noise[:, 2:])
+    logits = np.zeros(600)  # an unsure network: every match reaches the estimator
+    off = VerifyOptions(max_chance_probability=1.0)
+    assert decide_geometry(_Cameras(camera), item, logits, off) is not None
+    assert decide_geometry(_Cameras(camera), item, logits, VerifyOptions()) is None
+    # A real pair with 10 % inliers (60 of 600) is far beyond chance and stays verified.
+    points = np.c_[rng.uniform(-2, 2, (60, 2)), rng.uniform(6, 10, 60)]
+    cam2_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(np.array([0.0, 0.1, 0.0])), np.array([-1.0, 0.0, 0.2])
+    )
+    true1 = np.array([camera.img_from_cam(p) for p in points])
+    true2 = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
+    item = _pair_input(np.vstack([true1, noise[60:, :2]]), np.vstack([true2, noise[60:, 2:]]))
+    # The network keeps the true matches and 50 outliers; recollection counts all 600.
+    logits = np.r_[np.full(60, 3.0), np.full(50, -1.0), np.full(490, -5.0)]
+    geometry = decide_geometry(_Cameras(camera), item, logits, VerifyOptions())
+    assert geometry is not None
+    assert np.isin(np.arange(60), np.asarray(geometry.inlier_matches)[:, 0]).mean() > 0.9
+
+
+def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies():
+    from scnet_sfm.geometry import chance_log10_probability
+
+    camera = pycolmap.Camera(
+        model="SIMPLE_PINHOLE", width=640, height=480, params=[600.0, 320.0, 240.0]
+    )
+    geometry = pycolmap.TwoViewGeometry()
+    geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    geometry.inlier_matches = np.zeros((30, 2), np.uint32)
+    few = chance_log10_probability(geometry, 100, camera, camera, 4.0)
+    many = chance_log10_probability(geometry, 1000, camera, camera, 4.0)
+    assert few < -10 < many < 0
+    # 1000 random matches put about 23 inside an epipolar band: 30 is unremarkable.
+    geometry.config = pycolmap.TwoViewGeometryConfiguration.PLANAR
+    assert chance_log10_probability(geometry, 1000, camera, camera, 4.0) < -30

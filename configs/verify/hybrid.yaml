@@ -5,6 +5,8 @@ device: auto
 batch_size: 16
 mode: hybrid
 prune_threshold: -2.0
+# Reject a geometry that random matches would reach with this probability (1.0: off, as COLMAP).
+max_chance_probability: 1.0e-10
 geometry:
   min_num_inliers: 15    # COLMAP's default
   max_error_px: 4.0      # COLMAP's default RANSAC threshold
