@@ -52,8 +52,8 @@ from .model.scnet import SCNet
 from .model.weights import WeightsError, default_weights_path, load_weights
 
 MIN_CORRESPONDENCES = 8  # the 8-point minimum: fewer matches cannot define a geometry
-# Share of a pruned-set homography's inliers that the epipolar model of all raw matches must
-# explain to replace it (see prefer_epipolar).
+# Share of a pruned-set homography's inliers that the model of all raw matches must
+# explain to replace it (see prefer_full_set).
 PLANAR_AGREEMENT = 0.9
 MODES = ("hybrid", "threshold")
 PairCallback = Callable[["PairInput", np.ndarray, "pycolmap.TwoViewGeometry | None"], None]
@@ -252,8 +252,8 @@ def estimate_pair(
 
     threshold: pycolmap's estimator on the matches with logit > ``logit_threshold``, written
     with exactly those inliers. hybrid: pycolmap's robust estimator on the matches with
-    logit > ``prune_threshold``; a homography found there may give way to the epipolar model
-    of all raw matches (:func:`prefer_epipolar`); every raw match the model explains is then
+    logit > ``prune_threshold``; a homography found there may give way to COLMAP's model of
+    all raw matches (:func:`prefer_full_set`); every raw match the model explains is then
     collected (pruning may drop true inliers the network was unsure of) and the estimator runs
     once more on that nearly outlier-free set, so the final inliers are COLMAP's for one model.
     """
@@ -270,7 +270,7 @@ def estimate_pair(
     if not is_verified(geometry, options.geometry):
         return None
     if is_homography(geometry):
-        geometry = prefer_epipolar(inputs, item, geometry, options)
+        geometry = prefer_full_set(inputs, item, geometry, options)
     explained = consistent_matches(
         geometry, item.keypoints1, item.keypoints2, item.pair.matches, options.geometry.max_error_px
     )
@@ -284,28 +284,32 @@ def estimate_pair(
     return geometry
 
 
-def prefer_epipolar(
+def prefer_full_set(
     inputs: tuple, item: PairInput, planar: pycolmap.TwoViewGeometry, options: VerifyOptions
 ) -> pycolmap.TwoViewGeometry:
-    """The epipolar geometry of all raw matches instead of a homography found on the pruned ones,
-    when it explains nearly all of that homography's inliers.
+    """COLMAP's geometry of all raw matches instead of a homography found on the pruned ones,
+    when it explains nearly all of that homography's inliers (so it is not the outliers' model).
 
-    COLMAP calls a pair PLANAR when the homography's inliers are most of the epipolar model's.
-    Pruning can drop the off-plane inliers the network is least sure of and tip that ratio:
-    the facade of a 3D scene then looks planar, and only the facade's matches would be kept.
-    On the raw matches COLMAP's own decision sees the off-plane inliers again; its epipolar
-    model is taken only if it agrees with the pruned set's inliers (else it is the outliers'
-    model and the homography stays).
+    An epipolar model wins outright: COLMAP calls a pair PLANAR when the homography's inliers
+    are most of the epipolar model's, and pruning can drop the off-plane inliers the network
+    is least sure of and tip that ratio; the facade of a 3D scene then looks planar and only
+    the facade's matches would be kept. A homography wins when it has more inliers: it is the
+    same plane, and in a nearly planar scene the consensus on all matches estimates it better
+    than the consensus on a subset.
     """
     matches = item.pair.matches
     full = estimate_geometry(*inputs, matches[item.valid], options.geometry)
-    if is_homography(full) or not is_verified(full, options.geometry):
+    if not is_verified(full, options.geometry):
         return planar
     inliers = np.asarray(planar.inlier_matches)
     agree = consistent_matches(
         full, item.keypoints1, item.keypoints2, inliers, options.geometry.max_error_px
     )
-    return full if agree.mean() >= PLANAR_AGREEMENT else planar
+    if agree.mean() < PLANAR_AGREEMENT:
+        return planar
+    if is_homography(full) and len(full.inlier_matches) <= len(inliers):
+        return planar
+    return full
 
 
 def batches(items: list, size: int) -> Iterator[list]:
