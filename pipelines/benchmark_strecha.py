@@ -10,6 +10,8 @@ test 0.8, cross check) and ``mnn`` (mutual nearest neighbours, no ratio test). T
 databases are cached under ``--work``. A copy of each is then verified by every method:
 
 - ``colmap``: pycolmap ``geometric_verification`` (scnet-sfm's GeometryOptions: 4 px, 15 inliers);
+- ``colmap+chance``: the same, then ``verify``'s chance-consensus test on every geometry (what
+  that test alone gives COLMAP, apart from SC-Net);
 - ``magsac-F`` / ``magsac-E``: OpenCV USAC MAGSAC++ on the fundamental matrix (pixels) / the
   essential matrix (keypoints normalized through the database's cameras), same threshold;
 - ``scnet-hybrid`` / ``scnet-threshold``: ``scnet_sfm.verify.verify_database`` in each inlier
@@ -41,7 +43,7 @@ from scnet_sfm import colmap_io
 from scnet_sfm import evaluate as ev
 from scnet_sfm.colmap_io import ColmapDatabase
 from scnet_sfm.device import DEVICES, resolve_device
-from scnet_sfm.geometry import GeometryOptions, normalize_keypoints
+from scnet_sfm.geometry import GeometryOptions, chance_log10_probability, normalize_keypoints
 from scnet_sfm.model.weights import WeightsError, default_weights_path
 from scnet_sfm.verify import VerifyOptions, verify_database
 
@@ -134,6 +136,28 @@ def _match(features: Path, path: Path, max_ratio: float, options: BenchmarkOptio
 # --------------------------------------------------------------------------- methods
 
 
+def verify_colmap_with_chance_test(path: Path, options: BenchmarkOptions) -> None:
+    """COLMAP's verification, then the pairs whose geometry chance explains are rejected."""
+    colmap_io.colmap_verification(path, options.geometry.to_pycolmap(), options.num_threads)
+    limit = np.log10(VerifyOptions().max_chance_probability)
+    with ColmapDatabase(path) as db:
+        rejected = []
+        for pair in db.iter_pairs():
+            geometry = db.geometry(pair.image_id1, pair.image_id2)
+            if geometry is None or len(geometry.inlier_matches) == 0:
+                continue
+            chance = chance_log10_probability(
+                geometry,
+                len(pair.matches),
+                db.camera_of(pair.image_id1),
+                db.camera_of(pair.image_id2),
+                options.geometry.max_error_px,
+            )
+            if chance >= limit:
+                rejected.append((pair.image_id1, pair.image_id2, None))
+        db.write_geometries(rejected)
+
+
 def verify_magsac(path: Path, options: BenchmarkOptions, model: str) -> None:
     """OpenCV USAC MAGSAC++ on every pair; geometries written through colmap_io."""
     cv2.setNumThreads(options.num_threads)
@@ -223,6 +247,7 @@ def methods(options: BenchmarkOptions, logits: dict) -> dict[str, Callable[[Path
         "colmap": lambda p: colmap_io.colmap_verification(
             p, options.geometry.to_pycolmap(), options.num_threads
         ),
+        "colmap+chance": lambda p: verify_colmap_with_chance_test(p, options),
         "magsac-F": lambda p: verify_magsac(p, options, "F"),
         "magsac-E": lambda p: verify_magsac(p, options, "E"),
     }

@@ -383,14 +383,14 @@ def test_benchmark_methods_write_evaluable_geometries(benchmark, scene, random_w
         verify(path)
         scores = ev.evaluate_database(path, gt).pairs
         rows.append(benchmark.MethodResult("synthetic", "raw", name, 1.0, 2.0, scores, None))
-        if name.startswith("magsac") or name == "colmap":
+        if name.startswith(("magsac", "colmap")):
             assert scores.verified_pairs == 15 and scores.precision > 0.95, name
     with colmap_io.open_read_only(scene["db"]) as reader:
         truths = ev.label_pairs(reader, gt, ev.EvaluateOptions())
     assert set(logits) == set(truths)  # the hybrid run kept every pair's logits
     assert len(ev.sweep_logit_threshold(truths, logits).f_score) == 41
     text = benchmark.table(rows, "header")
-    assert text.count("\n| synthetic | raw |") == 5
+    assert text.count("\n| synthetic | raw |") == 6
 
 
 def test_benchmark_without_weights_skips_scnet_with_a_message(benchmark, monkeypatch, capsys):
@@ -398,7 +398,12 @@ def test_benchmark_without_weights_skips_scnet_with_a_message(benchmark, monkeyp
     assert benchmark.resolve_weights(None) is None
     assert "skipping the scnet-sfm verify methods" in capsys.readouterr().err
     options = benchmark.BenchmarkOptions(Path("unused"), None)
-    assert list(benchmark.methods(options, {})) == ["colmap", "magsac-F", "magsac-E"]
+    assert list(benchmark.methods(options, {})) == [
+        "colmap",
+        "colmap+chance",
+        "magsac-F",
+        "magsac-E",
+    ]
 
 
 def test_benchmark_replaces_the_readme_table(benchmark, tmp_path):
