@@ -6,13 +6,16 @@ DEGENERATE), the matrices and the inlier matches are decided exactly as COLMAP's
 verification would decide them. In pycolmap 4.2.1 that means CALIBRATED (with E) only when both
 cameras have a prior focal length; otherwise UNCALIBRATED with F (plus E and a refined shared
 camera when both images share one pinhole camera, or E when one side has a prior focal), and
-DEGENERATE for fisheye pairs without a prior focal length.
+DEGENERATE for fisheye pairs without a prior focal length. The one estimator that is not
+pycolmap's, OpenCV's PROSAC (:func:`prosac_fundamental_inliers`), only proposes an inlier set
+that pycolmap then estimates from.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import pycolmap
 from scipy.stats import binom
@@ -208,6 +211,51 @@ def geometry_from_inliers(
     if geometry.config not in _FAILED_CONFIGS:
         geometry.inlier_matches = _as_matches(inlier_matches, len(points1), len(points2))
     return geometry
+
+
+def prosac_fundamental_inliers(
+    points1: np.ndarray,
+    points2: np.ndarray,
+    ranked_matches: np.ndarray,
+    options: GeometryOptions | None = None,
+) -> np.ndarray:
+    """Inliers of a fundamental matrix found by PROSAC (OpenCV USAC) on ranked matches.
+
+    pycolmap's RANSAC samples uniformly; PROSAC (Chum and Matas, CVPR 2005) samples the
+    best-ranked matches first, which is what a learned score is for. Only the inlier set is
+    used: the geometry itself is estimated by pycolmap on it (:func:`estimate_geometry`).
+
+    Args:
+        points1, points2: (K1, 2), (K2, 2) keypoint pixel positions.
+        ranked_matches: (M, 2) keypoint indices, most trusted first.
+        options: threshold, confidence, trials and seed (defaults: GeometryOptions()).
+
+    Returns:
+        (M,) bool mask over ``ranked_matches``; all False when no model was found.
+    """
+    options = options or GeometryOptions()
+    points1 = _as_points(points1, "points1")
+    points2 = _as_points(points2, "points2")
+    ranked_matches = _as_matches(ranked_matches, len(points1), len(points2)).astype(np.int64)
+    found = np.zeros(len(ranked_matches), dtype=bool)
+    if len(ranked_matches) < 8:
+        return found
+    params = cv2.UsacParams()
+    params.sampler = cv2.SAMPLING_PROSAC
+    params.score = cv2.SCORE_METHOD_MSAC
+    params.loMethod = cv2.LOCAL_OPTIM_INNER_LO
+    params.threshold = options.max_error_px
+    params.confidence = options.confidence
+    params.maxIterations = options.max_num_trials
+    # OpenCV's generator is seeded per call; -1 (COLMAP's clock seed) maps to a fresh draw.
+    seed = options.random_seed if options.random_seed >= 0 else np.random.randint(2**31 - 1)
+    params.randomGeneratorState = seed
+    matrix, mask = cv2.findFundamentalMat(
+        points1[ranked_matches[:, 0]], points2[ranked_matches[:, 1]], params
+    )
+    if matrix is None or mask is None:
+        return found
+    return mask.ravel().astype(bool)
 
 
 def consistent_matches(

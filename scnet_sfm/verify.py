@@ -9,8 +9,10 @@ pairs, so an interrupted run leaves a consistent database and a re-run resumes.
 Inlier modes:
 - ``threshold``: the paper's rule, logit > ``logit_threshold``; pycolmap then estimates E / F / H
   and the configuration on those inliers only.
-- ``hybrid``: SC-Net prunes (logit > ``prune_threshold``, a looser cut), pycolmap's robust
-  estimator runs on what is kept, so the final inliers agree with one geometric model.
+- ``hybrid``: two hypotheses guided by SC-Net, pycolmap's robust estimator on the matches
+  it keeps (logit > ``prune_threshold``, a looser cut) and PROSAC over all matches in its
+  order; the one that explains more raw matches is completed with every raw match it
+  explains, so the final inliers agree with one geometric model.
 
 In both modes a geometry is kept only if chance could not have produced it: random matches would
 reach its inlier count with probability below ``max_chance_probability`` (see
@@ -47,6 +49,7 @@ from .geometry import (
     is_homography,
     is_verified,
     normalize_keypoints,
+    prosac_fundamental_inliers,
 )
 from .model.scnet import SCNet
 from .model.weights import WeightsError, default_weights_path, load_weights
@@ -251,32 +254,93 @@ def estimate_pair(
     """The pair's geometry by the inlier mode, or None when it has too few inliers.
 
     threshold: pycolmap's estimator on the matches with logit > ``logit_threshold``, written
-    with exactly those inliers. hybrid: pycolmap's robust estimator on the matches with
-    logit > ``prune_threshold``; a homography found there may give way to COLMAP's model of
-    all raw matches (:func:`prefer_full_set`); every raw match the model explains is then
-    collected (pruning may drop true inliers the network was unsure of) and the estimator runs
-    once more on that nearly outlier-free set, so the final inliers are COLMAP's for one model.
+    with exactly those inliers. hybrid: the better of two network-guided hypotheses (see
+    :func:`pruned_hypothesis` and :func:`ranked_hypothesis`), the one that explains more raw
+    matches, which is how RANSAC itself ranks models.
     """
-    threshold = options.logit_threshold if options.mode == "threshold" else options.prune_threshold
-    keep = (logits > threshold) & item.valid
-    if keep.sum() < options.geometry.min_num_inliers:
-        return None
     cameras = (reader.camera(item.pair.image_id1), reader.camera(item.pair.image_id2))
     inputs = (cameras[0], item.keypoints1, cameras[1], item.keypoints2)
     if options.mode == "threshold":
+        keep = (logits > options.logit_threshold) & item.valid
+        if keep.sum() < options.geometry.min_num_inliers:
+            return None
         geometry = geometry_from_inliers(*inputs, item.pair.matches[keep], options.geometry)
         return geometry if is_verified(geometry, options.geometry) else None
+    hypotheses = [
+        hypothesis
+        for hypothesis in (
+            pruned_hypothesis(inputs, item, logits, options),
+            ranked_hypothesis(inputs, item, logits, options),
+        )
+        if hypothesis is not None
+    ]
+    return max(hypotheses, key=lambda g: explained_matches(g, item, options).sum(), default=None)
+
+
+def pruned_hypothesis(
+    inputs: tuple, item: PairInput, logits: np.ndarray, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """pycolmap's robust estimator on the matches with logit > ``prune_threshold``.
+
+    A homography found there may give way to COLMAP's model of all raw matches
+    (:func:`prefer_full_set`); the result is then completed by :func:`recollect`.
+    """
+    keep = (logits > options.prune_threshold) & item.valid
+    if keep.sum() < options.geometry.min_num_inliers:
+        return None
     geometry = estimate_geometry(*inputs, item.pair.matches[keep], options.geometry)
     if not is_verified(geometry, options.geometry):
         return None
     if is_homography(geometry):
         geometry = prefer_full_set(inputs, item, geometry, options)
+    return recollect(inputs, item, geometry, options)
+
+
+def ranked_hypothesis(
+    inputs: tuple, item: PairInput, logits: np.ndarray, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """PROSAC over all matches in the network's order, then pycolmap on its inliers.
+
+    No cut is needed: PROSAC draws its first samples from the most confident matches and
+    widens the pool gradually, so it finds the model when the network ranks the true matches
+    first even where a fixed cut keeps too many outliers for uniform sampling (a 7-point
+    sample from a set with 20 % inliers is clean once in 80,000 draws). Completed by
+    :func:`recollect`, so configuration and inliers are still COLMAP's.
+    """
+    usable = np.flatnonzero(item.valid)
+    if len(usable) < options.geometry.min_num_inliers:
+        return None
+    ranked = item.pair.matches[usable[np.argsort(-logits[usable], kind="stable")]]
+    inliers = prosac_fundamental_inliers(item.keypoints1, item.keypoints2, ranked, options.geometry)
+    if inliers.sum() < options.geometry.min_num_inliers:
+        return None
+    geometry = estimate_geometry(*inputs, ranked[inliers], options.geometry)
+    if not is_verified(geometry, options.geometry):
+        return None
+    return recollect(inputs, item, geometry, options)
+
+
+def explained_matches(
+    geometry: pycolmap.TwoViewGeometry, item: PairInput, options: VerifyOptions
+) -> np.ndarray:
+    """[M] bool: the usable raw matches the geometry explains within the RANSAC threshold."""
     explained = consistent_matches(
         geometry, item.keypoints1, item.keypoints2, item.pair.matches, options.geometry.max_error_px
     )
-    refined = estimate_geometry(
-        *inputs, item.pair.matches[explained & item.valid], options.geometry
-    )
+    return explained & item.valid
+
+
+def recollect(
+    inputs: tuple, item: PairInput, geometry: pycolmap.TwoViewGeometry, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry:
+    """Every raw match the model explains, estimated once more.
+
+    The hypothesis was found on a subset, which may lack true inliers the network was unsure
+    of; on the nearly outlier-free set of explained matches pycolmap's estimate is COLMAP's
+    for that one model. Kept only if it has at least as many inliers.
+    """
+    explained = explained_matches(geometry, item, options)
+    refined = estimate_geometry(*inputs, item.pair.matches[explained], options.geometry)
     if is_verified(refined, options.geometry) and len(refined.inlier_matches) >= len(
         geometry.inlier_matches
     ):
@@ -297,8 +361,7 @@ def prefer_full_set(
     same plane, and in a nearly planar scene the consensus on all matches estimates it better
     than the consensus on a subset.
     """
-    matches = item.pair.matches
-    full = estimate_geometry(*inputs, matches[item.valid], options.geometry)
+    full = estimate_geometry(*inputs, item.pair.matches[item.valid], options.geometry)
     if not is_verified(full, options.geometry):
         return planar
     inliers = np.asarray(planar.inlier_matches)

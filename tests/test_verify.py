@@ -448,3 +448,33 @@ def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies()
     # 1000 random matches put about 23 inside an epipolar band: 30 is unremarkable.
     geometry.config = pycolmap.TwoViewGeometryConfiguration.PLANAR
     assert chance_log10_probability(geometry, 1000, camera, camera, 4.0) < -30
+
+
+def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_is_right():
+    from scnet_sfm.verify import decide_geometry, pruned_hypothesis
+
+    camera = pycolmap.Camera(
+        model="SIMPLE_PINHOLE", width=1600, height=1200, params=[1400.0, 800.0, 600.0]
+    )
+    rng = np.random.default_rng(5)
+    points = np.c_[rng.uniform(-3, 3, (80, 2)), rng.uniform(8, 14, 80)]
+    cam2_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(np.array([0.05, 0.2, 0.0])), np.array([-1.5, 0.1, 0.3])
+    )
+    true1 = np.array([camera.img_from_cam(p) for p in points])
+    true2 = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
+    noise = rng.uniform(0, 1, (2400, 4)) * [1600, 1200, 1600, 1200]
+    item = _pair_input(np.vstack([true1, noise[:, :2]]), np.vstack([true2, noise[:, 2:]]))
+    # The network ranks the 80 true matches first but is unsure of 1,600 outliers: the cut
+    # keeps them all (5 % inliers, hopeless for 7-point samples drawn uniformly).
+    logits = np.r_[rng.uniform(0.5, 2.0, 80), rng.uniform(-1.5, 0.4, 1600), np.full(800, -6.0)]
+    inputs = (camera, item.keypoints1, camera, item.keypoints2)
+    pruned = pruned_hypothesis(inputs, item, logits, VerifyOptions())
+    found_by_cut = 0 if pruned is None else np.isin(np.arange(80), pruned.inlier_matches).mean()
+    assert found_by_cut < 0.5
+    geometry = decide_geometry(_Cameras(camera), item, logits, VerifyOptions())
+    inliers = np.asarray(geometry.inlier_matches)[:, 0]
+    assert np.isin(np.arange(80), inliers).mean() > 0.95
+    # Seeded: the same pair gets the same geometry again (resume, re-runs).
+    again = decide_geometry(_Cameras(camera), item, logits, VerifyOptions())
+    assert np.array_equal(np.asarray(again.inlier_matches), np.asarray(geometry.inlier_matches))
