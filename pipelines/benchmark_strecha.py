@@ -439,6 +439,12 @@ def resolve_weights(weights: Path | None) -> Path | None:
 @click.option("--threads", default=2, show_default=True, help="pycolmap / OpenCV threads")
 @click.option("--scene", "scenes", multiple=True, help="only these scene folders (repeatable)")
 @click.option(
+    "--seed",
+    default=0,
+    show_default=True,
+    help="RANSAC seed of every method (hard pairs are a lottery: compare over seeds)",
+)
+@click.option(
     "--output",
     type=click.Path(dir_okay=False, path_type=Path),
     default=Path("outputs/benchmark_strecha.md"),
@@ -449,7 +455,7 @@ def resolve_weights(weights: Path | None) -> Path | None:
     type=click.Path(dir_okay=False, exists=True, path_type=Path),
     help="also replace the benchmark table of this README",
 )
-def main(root, work, weights, device, threads, scenes, output, readme) -> None:
+def main(root, work, weights, device, threads, scenes, seed, output, readme) -> None:
     """Benchmark every scene folder (images/ + gt.json) under ROOT."""
     folders = sorted(
         p for p in root.iterdir() if (p / "gt.json").is_file() and (p / "images").is_dir()
@@ -457,7 +463,8 @@ def main(root, work, weights, device, threads, scenes, output, readme) -> None:
     folders = [p for p in folders if not scenes or p.name in scenes]
     if not folders:
         raise click.ClickException(f"no scene folder with images/ and gt.json under {root}")
-    options = BenchmarkOptions(work, resolve_weights(weights), device, threads)
+    geometry = GeometryOptions(random_seed=seed)
+    options = BenchmarkOptions(work, resolve_weights(weights), device, threads, geometry)
     start = time.perf_counter()
     rows, raw_seconds = [], 0.0
     try:
@@ -468,7 +475,8 @@ def main(root, work, weights, device, threads, scenes, output, readme) -> None:
     except (colmap_io.DatabaseError, WeightsError, ValueError) as error:
         raise click.ClickException(str(error)) from None
     header = (
-        f"Strecha, pycolmap {pycolmap.__version__} CPU SIFT, {threads} threads, SC-Net on "
+        f"Strecha, pycolmap {pycolmap.__version__} CPU SIFT, {threads} threads, RANSAC seed "
+        f"{seed}, SC-Net on "
         f"{resolve_device(options.device)}, weights: "
         f"{options.weights.name if options.weights else 'none (SC-Net skipped)'}; whole run "
         f"{time.perf_counter() - start:.0f} s, of which {raw_seconds:.0f} s building raw "
