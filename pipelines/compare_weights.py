@@ -4,7 +4,8 @@
         outputs/finetune_real/scenes/freiburg \
         --weights scnet_sfm/model/weights/scnet-small.safetensors \
         --weights outputs/train_small/2-small_hard_synthetic/checkpoints/step_0004500.safetensors \
-        --work outputs/compare_weights --output outputs/compare_weights.md
+        --work outputs/compare_weights --output outputs/compare_weights.md \
+        --seed 0 --seed 1 --seed 2
 
 Every scene folder is one that ``pipelines/finetune_real.py`` builds: ``sparse/0`` (COLMAP's
 model, the pseudo ground truth, as YFCC's and SUN3D's were made), ``raw.db`` (mutual nearest-
@@ -41,21 +42,23 @@ class Row:
     scene: str
     variant: str
     method: str
+    seed: int
     scores: ev.PairScores
 
     def markdown(self) -> str:
         s = self.scores
         auc = " | ".join(f"{value:.1f}" for value in s.auc.values())
         return (
-            f"| {self.scene} | {self.variant} | {self.method} | {s.pairs} ({s.overlap_pairs}) | "
-            f"{s.verified_pairs} | {s.bad_pairs} | {auc} | {s.f_score:.3f} |"
+            f"| {self.scene} | {self.variant} | {self.method} | {self.seed} | "
+            f"{s.pairs} ({s.overlap_pairs}) | {s.verified_pairs} | {s.bad_pairs} | {auc} | "
+            f"{s.f_score:.3f} |"
         )
 
 
 def compare_scene(
-    scene: Path, weights: list[Path], work: Path, threads: int, device: str
+    scene: Path, weights: list[Path], work: Path, threads: int, device: str, seed: int
 ) -> list[Row]:
-    """Every method on both variants of one scene."""
+    """Every method on both variants of one scene, with one RANSAC seed."""
     gt = ev.load_ground_truth(scene / "sparse" / "0")
     methods = {"colmap": None, **{_label(path): path for path in weights}}
     rows = []
@@ -64,20 +67,26 @@ def compare_scene(
         if not raw.is_file():
             raise DatabaseError(f"{raw} not found: build the scene with pipelines/finetune_real.py")
         for method, path in methods.items():
-            copy = work / scene.name / variant / f"{method}.db"
+            copy = work / scene.name / variant / f"{method}-seed{seed}.db"
             copy.parent.mkdir(parents=True, exist_ok=True)
             for stale in copy.parent.glob(f"{copy.name}*"):
                 stale.unlink()
             colmap_io.copy_database(raw, copy)
+            geometry = GeometryOptions(random_seed=seed)
             if path is None:
-                colmap_io.colmap_verification(copy, GeometryOptions().to_pycolmap(), threads)
+                colmap_io.colmap_verification(copy, geometry.to_pycolmap(), threads)
             else:
                 options = VerifyOptions(
-                    weights=path, device=device, backup=False, progress=False, num_threads=threads
+                    weights=path,
+                    device=device,
+                    geometry=geometry,
+                    backup=False,
+                    progress=False,
+                    num_threads=threads,
                 )
                 verify_database(copy, options)
             scores = ev.evaluate_database(copy, gt, raw_path=raw).pairs
-            rows.append(Row(scene.name, variant, method, scores))
+            rows.append(Row(scene.name, variant, method, seed, scores))
             click.echo(rows[-1].markdown(), err=True)
     return rows
 
@@ -91,10 +100,22 @@ def _label(path: Path) -> str:
 
 def table(rows: list[Row]) -> str:
     header = (
-        "| scene | matching | method | pairs (GT overlap) | verified | bad | AUC@5 | AUC@10 | "
-        "AUC@20 | F |\n|---|---|---|---|---|---|---|---|---|---|"
+        "| scene | matching | method | seed | pairs (GT overlap) | verified | bad | AUC@5 | "
+        "AUC@10 | AUC@20 | F |\n|---|---|---|---|---|---|---|---|---|---|---|"
     )
     return "\n".join([header, *(row.markdown() for row in rows)])
+
+
+def summary(rows: list[Row]) -> str:
+    """Per method, AUC@5 and F averaged over every scene, variant and seed (the choice rule's
+    figure), and the bad pairs summed."""
+    lines = ["| method | mean AUC@5 | mean F | bad pairs |", "|---|---|---|---|"]
+    for method in dict.fromkeys(row.method for row in rows):
+        own = [row.scores for row in rows if row.method == method]
+        auc = sum(next(iter(s.auc.values())) for s in own) / len(own)
+        f_score = sum(s.f_score for s in own) / len(own)
+        lines.append(f"| {method} | {auc:.2f} | {f_score:.3f} | {sum(s.bad_pairs for s in own)} |")
+    return "\n".join(lines)
 
 
 @click.command()
@@ -112,8 +133,17 @@ def table(rows: list[Row]) -> str:
 @click.option("--work", type=click.Path(file_okay=False, path_type=Path), required=True)
 @click.option("--output", type=click.Path(dir_okay=False, path_type=Path), default=None)
 @click.option("--threads", default=2, show_default=True)
+@click.option(
+    "--seed",
+    "seeds",
+    multiple=True,
+    type=int,
+    default=(0,),
+    show_default=True,
+    help="RANSAC seed (repeatable: single pairs swing these small scenes, so average seeds)",
+)
 @click.option("--device", type=click.Choice(DEVICES), default="auto")
-def main(scenes, weights, work, output, threads, device) -> None:
+def main(scenes, weights, work, output, threads, seeds, device) -> None:
     """Compare COLMAP's verification and SC-Net WEIGHTS on reconstructed SCENES."""
     labels = [_label(path) for path in weights]
     if len(set(labels)) != len(labels) or "colmap" in labels:
@@ -121,12 +151,13 @@ def main(scenes, weights, work, output, threads, device) -> None:
     try:
         rows = [
             row
+            for seed in seeds
             for scene in scenes
-            for row in compare_scene(scene, list(weights), work, threads, device)
+            for row in compare_scene(scene, list(weights), work, threads, device, seed)
         ]
     except (DatabaseError, WeightsError, ev.EvaluationError) as error:
         raise click.ClickException(str(error)) from None
-    text = table(rows)
+    text = table(rows) + "\n\n" + summary(rows)
     click.echo(text)
     if output is not None:
         output.write_text(text + "\n")

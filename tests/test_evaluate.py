@@ -429,15 +429,21 @@ def test_compare_weights_scores_colmap_and_each_weights_on_both_variants(
     output = tmp_path / "table.md"
     args = [str(folder), "--weights", str(random_weights), "--weights", str(tiny_weights)]
     args += ["--work", str(tmp_path / "work"), "--output", str(output), "--device", "cpu"]
-    result = CliRunner().invoke(compare.main, args)
+    result = CliRunner().invoke(compare.main, [*args, "--seed", "0", "--seed", "1"])
     assert result.exit_code == 0, result.output
-    rows = [line for line in output.read_text().splitlines() if line.startswith("| synthetic")]
+    text = output.read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| synthetic")]
     methods = ["colmap", random_weights.stem, tiny_weights.stem]
-    assert [row.split(" | ")[1:3] for row in rows] == [
-        [variant, method] for variant in ("mnn", "ratio") for method in methods
+    assert [row.split(" | ")[1:4] for row in rows] == [
+        [variant, method, seed]
+        for seed in ("0", "1")
+        for variant in ("mnn", "ratio")
+        for method in methods
     ]
     colmap_rows = [row for row in rows if row.split(" | ")[2] == "colmap"]
     assert all("| 15 (15) | 15 | 0 |" in row for row in colmap_rows)  # verified all, none bad
+    means = [line.split(" | ") for line in text.splitlines() if line.startswith("| colmap |")]
+    assert len(means) == 1 and float(means[0][1]) > 0 and means[0][3] == "0 |"
 
     (folder / "raw.db").unlink()
     missing = CliRunner().invoke(compare.main, args)
