@@ -268,8 +268,10 @@ def consistent_matches(
     """Which matches a verified geometry explains within ``max_error_px`` (pixels).
 
     Sampson distance to F for epipolar configurations, symmetric-free forward transfer error
-    of H for PLANAR / PANORAMIC ones, the residuals COLMAP's estimators threshold. Used by the
-    hybrid mode to give back the inliers that pruning dropped once the model is known.
+    of H for PLANAR / PANORAMIC ones, the residuals COLMAP's estimators threshold. A geometry
+    with neither matrix (WATERMARK: COLMAP's inliers are a 2D translation of a static overlay,
+    stored without a model) explains exactly its own inliers. Used by the hybrid mode to give
+    back the inliers that pruning dropped once the model is known.
 
     Returns:
         (M,) bool mask over ``matches``.
@@ -281,9 +283,19 @@ def consistent_matches(
         projected = np.column_stack([x1, np.ones(len(x1))]) @ np.asarray(geometry.H).T
         with np.errstate(divide="ignore", invalid="ignore"):
             error = np.sum((projected[:, :2] / projected[:, 2:] - x2) ** 2, axis=1)
-    else:
+    elif geometry.F is not None:
         error = sampson_error(np.asarray(geometry.F), x1, x2)
+    else:
+        inliers = _as_matches(geometry.inlier_matches, len(points1), len(points2))
+        return _rows_in(matches, inliers)
     return np.nan_to_num(error, nan=np.inf) < max_error_px**2
+
+
+def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """(len(rows),) bool: which (i, j) rows of ``rows`` also appear in ``table``."""
+    as_pairs = rows[:, 0].astype(np.int64) << 32 | rows[:, 1].astype(np.int64)
+    known = table[:, 0].astype(np.int64) << 32 | table[:, 1].astype(np.int64)
+    return np.isin(as_pairs, known)
 
 
 def chance_log10_probability(

@@ -72,8 +72,9 @@ class VerifyOptions:
         batch_size: pairs per forward pass and per database transaction.
         mode: ``hybrid`` (default, see README for the measurements) or ``threshold``.
         logit_threshold: inlier cut of the ``threshold`` mode (paper: 0).
-        prune_threshold: keep cut of the ``hybrid`` mode; below 0 so that borderline inliers
-            reach the robust estimator, which then decides.
+        prune_threshold: keep cut of the ``hybrid`` mode's pruned hypothesis; below 0 so that
+            borderline inliers reach the robust estimator, which then decides (the PROSAC
+            hypothesis uses the network's order instead, no cut).
         geometry: pycolmap estimation options (COLMAP's defaults: 15 inliers, 4 px).
         max_chance_probability: a geometry whose inlier count random matches would reach with
             at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).

@@ -478,3 +478,16 @@ def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_
     # Seeded: the same pair gets the same geometry again (resume, re-runs).
     again = decide_geometry(_Cameras(camera), item, logits, VerifyOptions())
     assert np.array_equal(np.asarray(again.inlier_matches), np.asarray(geometry.inlier_matches))
+
+
+def test_a_geometry_without_a_model_explains_exactly_its_own_inliers():
+    from scnet_sfm.geometry import consistent_matches
+
+    # COLMAP stores WATERMARK pairs (a static overlay) with inliers but no F or H.
+    geometry = pycolmap.TwoViewGeometry()
+    geometry.config = pycolmap.TwoViewGeometryConfiguration.WATERMARK
+    geometry.inlier_matches = np.array([[0, 0], [2, 3]], np.uint32)
+    points = np.zeros((4, 2))
+    matches = np.array([[0, 0], [1, 1], [2, 3], [3, 2]], np.uint32)
+    explained = consistent_matches(geometry, points, points, matches, 4.0)
+    assert explained.tolist() == [True, False, True, False]
