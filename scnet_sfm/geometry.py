@@ -312,7 +312,7 @@ def chance_log10_probability(
     probability ``p``, and the inlier count would be Binomial(num_matches, p). A geometry whose
     inlier count that distribution reaches easily explains nothing. This is what lets every
     mutual-nearest-neighbour pair of unrelated images pass COLMAP's fixed 15-inlier floor:
-    500 random matches in 640 x 480 images put about 11 inside any epipolar model's band, and
+    500 random matches in 640 x 480 images put about 15 inside any epipolar model's band, and
     RANSAC picks the model that collects the most.
 
     ``p``: for an epipolar model (F, E), a band around the epipolar line, which is at most the

@@ -445,7 +445,7 @@ def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies()
     few = chance_log10_probability(geometry, 100, camera, camera, 4.0)
     many = chance_log10_probability(geometry, 1000, camera, camera, 4.0)
     assert few < -10 < many < 0
-    # 1000 random matches put about 23 inside an epipolar band: 30 is unremarkable.
+    # 1000 random matches put about 30 inside an epipolar band: 30 is unremarkable.
     geometry.config = pycolmap.TwoViewGeometryConfiguration.PLANAR
     assert chance_log10_probability(geometry, 1000, camera, camera, 4.0) < -30
 
