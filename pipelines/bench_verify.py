@@ -23,7 +23,7 @@ import click
 import pycolmap
 import torch
 
-from scnet_sfm.colmap_io import copy_database
+from scnet_sfm.colmap_io import fresh_copy
 from scnet_sfm.model import SCNet, SCNetConfig
 from scnet_sfm.model.weights import default_weights_path, load_weights, save_weights
 from scnet_sfm.verify import VerifyOptions, verify_database
@@ -88,9 +88,7 @@ def run_method(method: str, database: Path, weights: str | None) -> dict:
 
 def measure(method: str, source: Path, work: Path, weights: Path | None) -> dict:
     target = work / f"{method}-{source.name}"
-    for stale in work.glob(f"{target.name}*"):
-        stale.unlink()
-    copy_database(source, target)
+    fresh_copy(source, target)
     args = [
         sys.executable,
         __file__,

@@ -271,9 +271,7 @@ def run_method(
     run = options.work / "runs" / scene.name / variant
     run.mkdir(parents=True, exist_ok=True)
     database = run / f"{name}.db"
-    for stale in run.glob(f"{name}.db*"):
-        stale.unlink()
-    colmap_io.copy_database(raw, database)
+    colmap_io.fresh_copy(raw, database)
     start = time.perf_counter()
     verify(database)
     verify_seconds = time.perf_counter() - start

@@ -69,9 +69,7 @@ def compare_scene(
         for method, path in methods.items():
             copy = work / scene.name / variant / f"{method}-seed{seed}.db"
             copy.parent.mkdir(parents=True, exist_ok=True)
-            for stale in copy.parent.glob(f"{copy.name}*"):
-                stale.unlink()
-            colmap_io.copy_database(raw, copy)
+            colmap_io.fresh_copy(raw, copy)
             geometry = GeometryOptions(random_seed=seed)
             if path is None:
                 colmap_io.colmap_verification(copy, geometry.to_pycolmap(), threads)

@@ -40,6 +40,7 @@ pairs would be verified again, never skipped wrongly.
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import sqlite3
@@ -277,6 +278,16 @@ def copy_database(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> N
     if dst.exists():
         raise DatabaseError(f"{dst} already exists; remove it or choose another output path")
     _sqlite_copy(Path(src), dst)
+
+
+def fresh_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """Copy a database to ``dst`` after removing ``dst`` and its sidecars (journal, WAL,
+    evaluation cache: every file whose name starts with ``dst``'s), so that a benchmark's
+    verified copy starts from the raw database with nothing of an earlier run left."""
+    dst = Path(dst)
+    for stale in dst.parent.glob(f"{glob.escape(dst.name)}*"):
+        stale.unlink()
+    copy_database(src, dst)
 
 
 def _numbered_suffixes() -> Iterator[str]:

@@ -181,6 +181,21 @@ def test_copy_database(synthetic_scene, tmp_path):
         copy_database(synthetic_scene.database_path, copy)
 
 
+def test_fresh_copy_replaces_a_copy_and_its_sidecars(synthetic_scene, tmp_path):
+    from scnet_sfm.colmap_io import fresh_copy
+
+    copy = tmp_path / "run[1].db"  # glob characters in the name must not matter
+    copy.write_bytes(b"old verified copy")
+    sidecar = journal_path(copy)
+    sidecar.write_text("old journal")
+    neighbour = tmp_path / "run[1]-sparse.db"
+    neighbour.write_text("another method's copy")
+    fresh_copy(synthetic_scene.database_path, copy)
+    check_database(copy)
+    assert matches_table(copy) == matches_table(synthetic_scene.database_path)
+    assert not sidecar.exists() and neighbour.exists()
+
+
 # --------------------------------------------------------------------------- reading
 
 
