@@ -43,7 +43,7 @@ from scnet_sfm import colmap_io
 from scnet_sfm import evaluate as ev
 from scnet_sfm.colmap_io import ColmapDatabase
 from scnet_sfm.device import DEVICES, resolve_device
-from scnet_sfm.geometry import GeometryOptions, chance_log10_probability, normalize_keypoints
+from scnet_sfm.geometry import GeometryOptions, explained_by_chance, normalize_keypoints
 from scnet_sfm.model.weights import WeightsError, default_weights_path
 from scnet_sfm.verify import VerifyOptions, verify_database
 
@@ -139,21 +139,20 @@ def _match(features: Path, path: Path, max_ratio: float, options: BenchmarkOptio
 def verify_colmap_with_chance_test(path: Path, options: BenchmarkOptions) -> None:
     """COLMAP's verification, then the pairs whose geometry chance explains are rejected."""
     colmap_io.colmap_verification(path, options.geometry.to_pycolmap(), options.num_threads)
-    limit = np.log10(VerifyOptions().max_chance_probability)
     with ColmapDatabase(path) as db:
         rejected = []
         for pair in db.iter_pairs():
             geometry = db.geometry(pair.image_id1, pair.image_id2)
             if geometry is None or len(geometry.inlier_matches) == 0:
                 continue
-            chance = chance_log10_probability(
+            if explained_by_chance(
                 geometry,
                 len(pair.matches),
                 db.camera_of(pair.image_id1),
                 db.camera_of(pair.image_id2),
                 options.geometry.max_error_px,
-            )
-            if chance >= limit:
+                VerifyOptions().max_chance_probability,
+            ):
                 rejected.append((pair.image_id1, pair.image_id2, None))
         db.write_geometries(rejected)
 

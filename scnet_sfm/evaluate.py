@@ -60,7 +60,7 @@ import pycolmap
 
 from . import colmap_io
 from .colmap_io import DatabaseReader
-from .geometry import sampson_error
+from .geometry import rows_in, sampson_error
 from .geometry_math import skew
 
 CACHE_VERSION = 1
@@ -506,12 +506,7 @@ def _inliers_by_raw_pair(verified: DatabaseReader, raw: DatabaseReader) -> dict[
 
 
 def _check_inliers_are_raw(inliers: np.ndarray, truth: PairTruth) -> None:
-    width = np.uint64(max(int(truth.matches.max(initial=0)), int(inliers.max(initial=0))) + 1)
-
-    def codes(matches: np.ndarray) -> np.ndarray:
-        return matches[:, 0].astype(np.uint64) * width + matches[:, 1].astype(np.uint64)
-
-    if not np.isin(codes(inliers), codes(truth.matches)).all():
+    if not rows_in(inliers, truth.matches).all():
         raise EvaluationError(
             f"pair ({truth.image1}, {truth.image2}) has inliers that are not raw matches; "
             "evaluate a verified copy of the raw database"

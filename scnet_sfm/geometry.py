@@ -286,16 +286,21 @@ def consistent_matches(
     elif geometry.F is not None:
         error = sampson_error(np.asarray(geometry.F), x1, x2)
     else:
-        inliers = _as_matches(geometry.inlier_matches, len(points1), len(points2))
-        return _rows_in(matches, inliers)
+        return rows_in(matches, np.asarray(geometry.inlier_matches).reshape(-1, 2))
     return np.nan_to_num(error, nan=np.inf) < max_error_px**2
 
 
-def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """(len(rows),) bool: which (i, j) rows of ``rows`` also appear in ``table``."""
-    as_pairs = rows[:, 0].astype(np.int64) << 32 | rows[:, 1].astype(np.int64)
-    known = table[:, 0].astype(np.int64) << 32 | table[:, 1].astype(np.int64)
-    return np.isin(as_pairs, known)
+def rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """(len(rows),) bool: which (i, j) match rows of ``rows`` also appear in ``table``.
+
+    Both are (N, 2) keypoint-index arrays (uint32 in COLMAP), packed into one int64 each.
+    """
+
+    def packed(matches: np.ndarray) -> np.ndarray:
+        matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+        return matches[:, 0] << 32 | matches[:, 1]
+
+    return np.isin(packed(rows), packed(table))
 
 
 def chance_log10_probability(
@@ -324,19 +329,33 @@ def chance_log10_probability(
     Returns:
         log10 P(Binomial(num_matches, p) >= number of inliers), <= 0; -inf when it underflows.
     """
+
+    def band_probability(camera: pycolmap.Camera) -> float:
+        area = float(camera.width) * float(camera.height)
+        if is_homography(geometry):
+            return np.pi * max_error_px**2 / area
+        return 2 * np.sqrt(2) * max_error_px * np.hypot(camera.width, camera.height) / area
+
+    probability = min(max(band_probability(camera1), band_probability(camera2)), 1.0)
     inliers = len(geometry.inlier_matches)
-    error = max_error_px
-    areas = [float(camera.width) * float(camera.height) for camera in (camera1, camera2)]
-    if is_homography(geometry):
-        probabilities = [np.pi * error**2 / area for area in areas]
-    else:
-        diagonals = [np.hypot(camera.width, camera.height) for camera in (camera1, camera2)]
-        probabilities = [
-            2 * np.sqrt(2) * error * diagonal / area
-            for diagonal, area in zip(diagonals, areas, strict=True)
-        ]
-    probability = min(max(probabilities), 1.0)
     return float(binom.logsf(inliers - 1, num_matches, probability) / np.log(10))
+
+
+def explained_by_chance(
+    geometry: pycolmap.TwoViewGeometry,
+    num_matches: int,
+    camera1: pycolmap.Camera,
+    camera2: pycolmap.Camera,
+    max_error_px: float,
+    max_probability: float,
+) -> bool:
+    """Whether random matches reach the geometry's inlier count with probability at least
+    ``max_probability`` (:func:`chance_log10_probability`); never for ``max_probability`` >= 1,
+    which turns the test off."""
+    if max_probability >= 1:
+        return False
+    chance = chance_log10_probability(geometry, num_matches, camera1, camera2, max_error_px)
+    return chance >= np.log10(max_probability)
 
 
 def is_homography(geometry: pycolmap.TwoViewGeometry) -> bool:

@@ -42,9 +42,9 @@ from .config import from_mapping
 from .device import check_device_name, resolve_device
 from .geometry import (
     GeometryOptions,
-    chance_log10_probability,
     consistent_matches,
     estimate_geometry,
+    explained_by_chance,
     geometry_from_inliers,
     is_homography,
     is_verified,
@@ -237,16 +237,16 @@ def decide_geometry(
     """Inliers and geometry of one pair, or None when the pair fails: too few inliers, or
     so few for its number of matches that chance explains them (see the module docstring)."""
     geometry = estimate_pair(reader, item, logits, options)
-    if geometry is None or options.max_chance_probability >= 1:
-        return geometry
-    chance = chance_log10_probability(
+    if geometry is None or explained_by_chance(
         geometry,
         int(item.valid.sum()),
         reader.camera(item.pair.image_id1),
         reader.camera(item.pair.image_id2),
         options.geometry.max_error_px,
-    )
-    return geometry if chance < np.log10(options.max_chance_probability) else None
+        options.max_chance_probability,
+    ):
+        return None
+    return geometry
 
 
 def estimate_pair(

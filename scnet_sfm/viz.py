@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from . import colmap_io
+from .geometry import rows_in
 
 APPLICATION_ID = "scnet-sfm"
 INLIER_COLOR = (40, 200, 60)
@@ -403,10 +404,7 @@ def inlier_mask(matches: np.ndarray, geometry) -> np.ndarray:
     """Which raw matches (M, 2) are among the geometry's inlier matches (all False for None)."""
     if geometry is None or len(geometry.inlier_matches) == 0:
         return np.zeros(len(matches), dtype=bool)
-    inliers = np.asarray(geometry.inlier_matches, dtype=np.int64).reshape(-1, 2)
-    width = int(max(matches[:, 1].max(initial=0), inliers[:, 1].max())) + 1
-    keys = matches[:, 0].astype(np.int64) * width + matches[:, 1]
-    return np.isin(keys, inliers[:, 0] * width + inliers[:, 1])
+    return rows_in(matches, np.asarray(geometry.inlier_matches))
 
 
 def _config_name(geometry) -> str:
