@@ -23,7 +23,7 @@ import click
 import pycolmap
 import torch
 
-from scnet_sfm.colmap_io import fresh_copy
+from scnet_sfm.colmap import fresh_copy
 from scnet_sfm.model import SCNet, SCNetConfig
 from scnet_sfm.model.weights import default_weights_path, load_weights, save_weights
 from scnet_sfm.verify import VerifyOptions, verify_database

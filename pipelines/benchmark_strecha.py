@@ -39,12 +39,13 @@ import cv2
 import numpy as np
 import pycolmap
 
-from scnet_sfm import colmap_io
+from scnet_sfm import baselines, colmap
 from scnet_sfm import evaluate as ev
-from scnet_sfm.colmap_io import ColmapDatabase
+from scnet_sfm.colmap import ColmapDatabase
 from scnet_sfm.device import DEVICES, resolve_device
-from scnet_sfm.geometry import GeometryOptions, explained_by_chance, normalize_keypoints
-from scnet_sfm.model.weights import WeightsError, default_weights_path
+from scnet_sfm.errors import WeightsError
+from scnet_sfm.model.weights import default_weights_path
+from scnet_sfm.two_view import GeometryOptions, explained_by_chance, normalize_keypoints
 from scnet_sfm.verify import VerifyOptions, verify_database
 
 VARIANTS = {"ratio": 0.8, "mnn": 1.0}  # SIFT max_ratio; 1.0 turns the ratio test off
@@ -124,7 +125,7 @@ def _extract(path: Path, images: Path, options: BenchmarkOptions) -> None:
 
 
 def _match(features: Path, path: Path, max_ratio: float, options: BenchmarkOptions) -> None:
-    colmap_io.copy_database(features, path)
+    colmap.copy_database(features, path)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
     matching.skip_geometric_verification = True
@@ -138,7 +139,7 @@ def _match(features: Path, path: Path, max_ratio: float, options: BenchmarkOptio
 
 def verify_colmap_with_chance_test(path: Path, options: BenchmarkOptions) -> None:
     """COLMAP's verification, then the pairs whose geometry chance explains are rejected."""
-    colmap_io.colmap_verification(path, options.geometry.to_pycolmap(), options.num_threads)
+    baselines.colmap_verification(path, options.geometry.to_pycolmap(), options.num_threads)
     with ColmapDatabase(path) as db:
         rejected = []
         for pair in db.iter_pairs():
@@ -158,7 +159,7 @@ def verify_colmap_with_chance_test(path: Path, options: BenchmarkOptions) -> Non
 
 
 def verify_magsac(path: Path, options: BenchmarkOptions, model: str) -> None:
-    """OpenCV USAC MAGSAC++ on every pair; geometries written through colmap_io."""
+    """OpenCV USAC MAGSAC++ on every pair; geometries written through colmap."""
     cv2.setNumThreads(options.num_threads)
     with ColmapDatabase(path) as db:
         items = [
@@ -169,7 +170,7 @@ def verify_magsac(path: Path, options: BenchmarkOptions, model: str) -> None:
 
 
 def _magsac_geometry(
-    db: ColmapDatabase, pair: colmap_io.ImagePair, geometry: GeometryOptions, model: str
+    db: ColmapDatabase, pair: colmap.ImagePair, geometry: GeometryOptions, model: str
 ) -> pycolmap.TwoViewGeometry | None:
     if len(pair.matches) < geometry.min_num_inliers:
         return None
@@ -243,7 +244,7 @@ def verify_scnet(path: Path, options: BenchmarkOptions, mode: str, logits: dict 
 def methods(options: BenchmarkOptions, logits: dict) -> dict[str, Callable[[Path], None]]:
     """Verifiers by name; the SC-Net ones only with weights (the hybrid run keeps logits)."""
     table = {
-        "colmap": lambda p: colmap_io.colmap_verification(
+        "colmap": lambda p: baselines.colmap_verification(
             p, options.geometry.to_pycolmap(), options.num_threads
         ),
         "colmap+chance": lambda p: verify_colmap_with_chance_test(p, options),
@@ -270,7 +271,7 @@ def run_method(
     run = options.work / "runs" / scene.name / variant
     run.mkdir(parents=True, exist_ok=True)
     database = run / f"{name}.db"
-    colmap_io.fresh_copy(raw, database)
+    colmap.fresh_copy(raw, database)
     start = time.perf_counter()
     verify(database)
     verify_seconds = time.perf_counter() - start
@@ -320,7 +321,7 @@ def run_scene(scene: Path, options: BenchmarkOptions) -> tuple[list[MethodResult
         plots.mkdir(parents=True, exist_ok=True)
         ev.plot_pose_curves(curves, plots / f"{scene.name}-{variant}-pose.png")
         if logits:
-            with colmap_io.open_read_only(raw) as reader:
+            with colmap.open_read_only(raw) as reader:
                 truths = ev.label_pairs(reader, gt, ev.EvaluateOptions())
             sweeps[variant] = ev.sweep_logit_threshold(truths, logits)
     if sweeps:
@@ -469,7 +470,7 @@ def main(root, work, weights, device, threads, scenes, seed, output, readme) -> 
             scene_rows, scene_raw_seconds = run_scene(scene, options)
             rows += scene_rows
             raw_seconds += scene_raw_seconds
-    except (colmap_io.DatabaseError, WeightsError, ValueError) as error:
+    except (colmap.DatabaseError, WeightsError, ValueError) as error:
         raise click.ClickException(str(error)) from None
     header = (
         f"Strecha, pycolmap {pycolmap.__version__} CPU SIFT, {threads} threads, RANSAC seed "

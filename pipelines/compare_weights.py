@@ -24,12 +24,11 @@ from pathlib import Path
 
 import click
 
-from scnet_sfm import colmap_io
+from scnet_sfm import baselines, colmap
 from scnet_sfm import evaluate as ev
-from scnet_sfm.colmap_io import DatabaseError
 from scnet_sfm.device import DEVICES
-from scnet_sfm.geometry import GeometryOptions
-from scnet_sfm.model.weights import WeightsError
+from scnet_sfm.errors import DatabaseError, WeightsError
+from scnet_sfm.two_view import GeometryOptions
 from scnet_sfm.verify import VerifyOptions, verify_database
 
 VARIANTS = {"mnn": "raw.db", "ratio": "colmap.db"}
@@ -69,10 +68,10 @@ def compare_scene(
         for method, path in methods.items():
             copy = work / scene.name / variant / f"{method}-seed{seed}.db"
             copy.parent.mkdir(parents=True, exist_ok=True)
-            colmap_io.fresh_copy(raw, copy)
+            colmap.fresh_copy(raw, copy)
             geometry = GeometryOptions(random_seed=seed)
             if path is None:
-                colmap_io.colmap_verification(copy, geometry.to_pycolmap(), threads)
+                baselines.colmap_verification(copy, geometry.to_pycolmap(), threads)
             else:
                 options = VerifyOptions(
                     weights=path,

@@ -43,20 +43,12 @@ from pathlib import Path
 
 import click
 
-from scnet_sfm import colmap_io
-from scnet_sfm.config import ConfigError
-from scnet_sfm.data.dataset import (
-    DataError,
-    PairDataset,
-    PairRecord,
-    synthetic_records,
-    write_pairs,
-)
+from scnet_sfm import baselines, colmap
+from scnet_sfm.data.dataset import PairDataset, PairRecord, synthetic_records, write_pairs
 from scnet_sfm.data.from_colmap import ExportOptions, export_colmap_pairs
-from scnet_sfm.geometry import GeometryOptions
+from scnet_sfm.errors import ConfigError, DataError, MappingError, WeightsError
 from scnet_sfm.mapping import (
     ExtractionOptions,
-    MappingError,
     MatchingOptions,
     ReconstructOptions,
     extract_features,
@@ -64,7 +56,6 @@ from scnet_sfm.mapping import (
     match_features,
     reconstruct,
 )
-from scnet_sfm.model.weights import WeightsError
 from scnet_sfm.train import (
     TrainConfig,
     format_scores,
@@ -72,6 +63,7 @@ from scnet_sfm.train import (
     train,
     validate_weights,
 )
+from scnet_sfm.two_view import GeometryOptions
 
 # scnet_sfm.train draws its own synthetic splits from seed and seed + 1.
 SYNTHETIC_SEED_OFFSET = 2
@@ -147,14 +139,14 @@ def build_once(path: Path, make: Callable[[Path], None]) -> Path:
 
 
 def matched_copy(features: Path, path: Path, matching: MatchingOptions) -> None:
-    colmap_io.copy_database(features, path)
+    colmap.copy_database(features, path)
     match_features(path, matching, progress=False)
 
 
 def colmap_verified_copy(features: Path, path: Path, threads: int) -> None:
     """COLMAP's default chain: ratio-test matching, then its geometric verification."""
     matched_copy(features, path, MatchingOptions(device="cpu", num_threads=threads))
-    colmap_io.colmap_verification(path, GeometryOptions().to_pycolmap(), threads)
+    baselines.colmap_verification(path, GeometryOptions().to_pycolmap(), threads)
 
 
 def pseudo_ground_truth(scene: Scene, root: Path, threads: int, max_pairs: int | None):
@@ -303,7 +295,7 @@ def main(
                 report, files[scene.name] = pseudo_ground_truth(
                     scene, out / "scenes" / scene.name, threads, max_pairs
                 )
-            except (MappingError, colmap_io.DatabaseError) as error:
+            except (MappingError, colmap.DatabaseError) as error:
                 if scene.name == val_scene:
                     raise
                 click.echo(f"skipping {scene.name}: no pseudo ground truth ({error})", err=True)
@@ -318,7 +310,7 @@ def main(
         config = dataclasses.replace(config, data=data)
         initial = validate_weights(config, config.init_weights)
         weights = train(config, out / "train", resume=resume)
-    except (ConfigError, DataError, WeightsError, MappingError, colmap_io.DatabaseError) as error:
+    except (ConfigError, DataError, WeightsError, MappingError, colmap.DatabaseError) as error:
         raise click.ClickException(str(error)) from None
     metrics = out / "train" / "metrics.jsonl"
     final = json.loads(metrics.read_text().splitlines()[-1])

@@ -30,10 +30,10 @@ from pathlib import Path
 
 import click
 
-from scnet_sfm.config import ConfigError
-from scnet_sfm.data.dataset import DataError, concatenate_pairs, read_file_attrs, synthetic_file
+from scnet_sfm.data.dataset import concatenate_pairs, read_file_attrs, synthetic_file
 from scnet_sfm.data.rendered import RenderOptions, write_rendered
-from scnet_sfm.model.weights import WeightsError, load_weights
+from scnet_sfm.errors import ConfigError, DataError, WeightsError
+from scnet_sfm.model.weights import load_weights
 from scnet_sfm.train import (
     TrainConfig,
     format_scores,

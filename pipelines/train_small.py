@@ -22,9 +22,8 @@ from pathlib import Path
 
 import click
 
-from scnet_sfm.config import ConfigError
-from scnet_sfm.data.dataset import DataError
-from scnet_sfm.model.weights import WeightsError, load_weights, read_metadata
+from scnet_sfm.errors import ConfigError, DataError, WeightsError
+from scnet_sfm.model.weights import load_weights, read_metadata
 from scnet_sfm.train import TrainConfig, train
 
 

@@ -10,22 +10,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .colmap_io import DatabaseError
-from .config import ConfigError
-from .mapping import MappingError
-from .model.weights import WeightsError
-from .viz import VizError
-
-# ValueError covers invalid option values (VerifyOptions, GeometryOptions) raised in the library.
-USER_ERRORS: tuple[type[Exception], ...] = (
-    ConfigError,
-    WeightsError,
-    DatabaseError,
-    MappingError,
-    VizError,
-    ValueError,
-)
-
+from .errors import ScnetError
 
 # scnet_sfm.device.DEVICES, spelled out so that --help does not import torch.
 _DEVICE_CHOICE = click.Choice(["auto", "cpu", "cuda"])
@@ -38,7 +23,7 @@ def user_errors(command):
     def wrapper(*args, **kwargs):
         try:
             return command(*args, **kwargs)
-        except USER_ERRORS as error:
+        except ScnetError as error:
             raise click.ClickException(str(error)) from None
 
     return wrapper
@@ -139,7 +124,7 @@ def verify(
     rerun_pairs,
 ) -> None:
     """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries."""
-    from .geometry import GeometryOptions
+    from .two_view import GeometryOptions
     from .verify import VerifyOptions, verify_database
     from .viz import pair_logger, recording
 

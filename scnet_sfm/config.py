@@ -10,11 +10,9 @@ from typing import Any, TypeVar
 
 import yaml
 
+from .errors import ConfigError
+
 T = TypeVar("T")
-
-
-class ConfigError(ValueError):
-    """A configuration the user can fix: unknown key, wrong type, invalid value."""
 
 
 def from_mapping(cls: type[T], values: dict[str, Any]) -> T:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .config import ConfigError
+from .errors import ConfigError
 
 # The device names options accept, for SC-Net (torch) and for pycolmap's SIFT alike.
 DEVICES = ("auto", "cpu", "cuda")

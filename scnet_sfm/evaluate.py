@@ -7,7 +7,7 @@ sparse model, a logit-threshold sweep of SC-Net on the raw matches, and plots.
 pair once and the per-pair predictions go to a JSON cache (``<verified>.scnet-eval.json`` by
 default); ``score_pairs`` computes every metric from that cache only. A cache whose fingerprint
 (input files' paths, sizes and modification times, options) still matches is reused.
-Databases are only read, through ``colmap_io.open_read_only``.
+Databases are only read, through ``colmap.open_read_only``.
 
 Ground truth (``load_ground_truth``) is a COLMAP sparse model folder (binary or text) or a
 ``gt.json`` mapping image names to ``{"K", "R", "t", "width", "height"}`` with R, t
@@ -58,10 +58,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from . import colmap_io
-from .colmap_io import DatabaseReader
-from .geometry import rows_in, sampson_error
-from .geometry_math import skew
+from . import colmap
+from .colmap import DatabaseReader
+from .epipolar import relative_pose_errors, skew
+from .errors import EvaluationError
+from .two_view import rows_in, sampson_error
 
 CACHE_VERSION = 1
 SWEEP_THRESHOLDS = tuple(float(t) for t in np.linspace(-5.0, 5.0, 41))  # logits, step 0.25
@@ -69,10 +70,6 @@ PREDICTIONS_SUFFIX = ".scnet-eval.json"
 _MIN_POSE_INLIERS = 5  # the five-point minimum of an essential matrix
 _MAP_BIN_DEG = 5.0  # OANet's histogram bin width
 _POSE_MIN_TRIALS, _POSE_MAX_TRIALS = 100, 10000  # RANSAC iterations of the pose from inliers
-
-
-class EvaluationError(ValueError):
-    """Ground truth or evaluation inputs that cannot be used; the message says what to fix."""
 
 
 @dataclass(frozen=True)
@@ -461,23 +458,6 @@ def _pose_errors(
     return {"rotation_error": rotation, "translation_error": translation}
 
 
-def relative_pose_errors(
-    rotation: np.ndarray, translation: np.ndarray, true_rotation: np.ndarray, true_translation
-) -> tuple[float, float]:
-    """(rotation error, translation direction error) in degrees; see the module docstring.
-
-    Both angles go through atan2 (sine and cosine parts), which stays exact near 0 where
-    arccos loses half the digits.
-    """
-    difference = np.asarray(rotation, dtype=np.float64).T @ np.asarray(true_rotation)
-    sine = np.linalg.norm(difference - difference.T) / (2 * math.sqrt(2))
-    cosine = (np.trace(difference) - 1) / 2
-    t = np.asarray(translation, dtype=np.float64).ravel()
-    t_true = np.asarray(true_translation, dtype=np.float64).ravel()
-    translation_error = math.atan2(np.linalg.norm(np.cross(t, t_true)), abs(t @ t_true))
-    return math.degrees(math.atan2(sine, cosine)), math.degrees(translation_error)
-
-
 def _check_same_keypoints(verified: DatabaseReader, raw: DatabaseReader) -> None:
     if verified.path.resolve() == raw.path.resolve():
         return
@@ -702,7 +682,7 @@ def score_raw_matches(
 
     Works on a scratch copy, because pycolmap writes the header of every database it opens.
     """
-    from .colmap_io import ColmapDatabase
+    from .colmap import ColmapDatabase
     from .device import resolve_device
     from .verify import MIN_CORRESPONDENCES, PairReader, batches, load_model
     from .verify import score_pairs as score_batch
@@ -712,7 +692,7 @@ def score_raw_matches(
     logits = {}
     with tempfile.TemporaryDirectory(prefix="scnet-sfm-eval-") as scratch:
         copy = Path(scratch) / raw_path.name
-        colmap_io.copy_database(raw_path, copy)
+        colmap.copy_database(raw_path, copy)
         with ColmapDatabase(copy) as db:
             reader = PairReader(db)
             pairs = [p for p in db.iter_pairs() if len(p.matches) >= MIN_CORRESPONDENCES]
@@ -951,11 +931,11 @@ def evaluate_database(
 def _open_pair(
     verified_path: Path, raw_path: Path
 ) -> Iterator[tuple[DatabaseReader, DatabaseReader]]:
-    with colmap_io.open_read_only(verified_path) as verified:
+    with colmap.open_read_only(verified_path) as verified:
         if raw_path.resolve() == verified_path.resolve():
             yield verified, verified
             return
-        with colmap_io.open_read_only(raw_path) as raw:
+        with colmap.open_read_only(raw_path) as raw:
             yield verified, raw
 
 
@@ -996,7 +976,7 @@ def evaluate(
         )
     if weights is not None:
         raw = Path(raw_path or verified_path)
-        with colmap_io.open_read_only(raw) as reader:
+        with colmap.open_read_only(raw) as reader:
             truths = label_pairs(reader, gt, options)
         logits = score_raw_matches(raw, weights, device)
         evaluation = replace(evaluation, sweep=sweep_logit_threshold(truths, logits))

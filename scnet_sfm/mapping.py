@@ -33,11 +33,11 @@ from typing import TYPE_CHECKING, Any
 
 import pycolmap
 
-from . import colmap_io
-from .colmap_io import DatabaseError
-from .config import ConfigError, from_mapping, load_yaml
+from . import colmap
+from .config import from_mapping, load_yaml
 from .device import check_device_name
-from .model.weights import WeightsError, default_weights_path
+from .errors import ConfigError, DatabaseError, MappingError, WeightsError
+from .model.weights import default_weights_path
 from .verify import VerifyOptions, VerifyReport, verify_database
 
 if TYPE_CHECKING:
@@ -54,10 +54,6 @@ _MATCH_FUNCTIONS = {
     "exhaustive": pycolmap.match_exhaustive,
     "sequential": pycolmap.match_sequential,
 }
-
-
-class MappingError(Exception):
-    """A stage cannot run or produced nothing usable; the message says why and what to do."""
 
 
 # --------------------------------------------------------------------------- options
@@ -163,7 +159,7 @@ class MatchingOptions:
         options.sift.max_ratio = 1.0 if self.mutual_nn else self.max_ratio
         return options
 
-    def pairing_options(self) -> colmap_io.PairingOptions:
+    def pairing_options(self) -> colmap.PairingOptions:
         if self.method == "exhaustive":
             return pycolmap.ExhaustivePairingOptions()
         options = pycolmap.SequentialPairingOptions()
@@ -455,8 +451,8 @@ def match_features(
     database = Path(database)
     pairing = options.pairing_options()
     with _quiet_colmap():
-        planned = colmap_io.planned_pair_ids(database, pairing)
-    with colmap_io.open_read_only(database) as reader:
+        planned = colmap.planned_pair_ids(database, pairing)
+    with colmap.open_read_only(database) as reader:
         missing = planned - reader.attempted_pair_ids()
     if missing:
         _note(progress, f"matching {len(missing)} image pairs ({options.method})")
@@ -536,10 +532,10 @@ def _is_model(path: Path) -> bool:
 
 def _check_mappable(database: Path, image_dir: Path) -> int:
     """The number of images in the database; raises unless mapping can start."""
-    colmap_io.check_database(database, writable=False)
+    colmap.check_database(database, writable=False)
     if not image_dir.is_dir():
         raise MappingError(f"image folder not found: {image_dir}")
-    with colmap_io.open_read_only(database) as reader:
+    with colmap.open_read_only(database) as reader:
         if reader.num_verified_pairs() == 0:
             raise DatabaseError(
                 f"{database} has no verified pairs; run `scnet-sfm verify {database}` first"
@@ -625,7 +621,7 @@ def _extracted_images(database: Path) -> dict[str, int]:
     """Camera id by image name, for the images that have keypoints."""
     if not database.exists():
         return {}
-    with colmap_io.open_read_only(database) as reader:
+    with colmap.open_read_only(database) as reader:
         extracted = reader.num_keypoints()
         return {
             name: camera_id

@@ -58,19 +58,14 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from .config import ConfigError, apply_overrides, from_mapping, load_yaml
-from .data.dataset import (
-    DataError,
-    PairBatch,
-    PairDataset,
-    collate_pairs,
-    synthetic_file,
-)
+from .config import apply_overrides, from_mapping, load_yaml
+from .data.dataset import PairBatch, PairDataset, collate_pairs, synthetic_file
 from .data.synthetic import SyntheticDatasetOptions
 from .device import resolve_device
+from .errors import ConfigError, DataError, WeightsError
 from .model.loss import LossConfig, scnet_loss
 from .model.scnet import SCNet, SCNetConfig
-from .model.weights import WeightsError, load_weights, save_weights
+from .model.weights import load_weights, save_weights
 
 SYNTHETIC = "synthetic"
 POSE_THRESHOLDS_DEG = (5, 10, 15, 20)

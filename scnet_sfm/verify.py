@@ -36,11 +36,14 @@ import numpy as np
 import pycolmap
 import torch
 
-from . import colmap_io
-from .colmap_io import ColmapDatabase, DatabaseError, ImagePair
+from . import colmap
+from .colmap import ColmapDatabase, ImagePair
 from .config import from_mapping
 from .device import check_device_name, resolve_device
-from .geometry import (
+from .errors import ConfigError, DatabaseError, WeightsError
+from .model.scnet import SCNet
+from .model.weights import default_weights_path, load_weights
+from .two_view import (
     GeometryOptions,
     consistent_matches,
     estimate_geometry,
@@ -51,8 +54,6 @@ from .geometry import (
     normalize_keypoints,
     prosac_fundamental_inliers,
 )
-from .model.scnet import SCNet
-from .model.weights import WeightsError, default_weights_path, load_weights
 
 MIN_CORRESPONDENCES = 8  # the 8-point minimum: fewer matches cannot define a geometry
 # Share of a pruned-set homography's inliers that the model of all raw matches must
@@ -110,15 +111,15 @@ class VerifyOptions:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.batch_size < 1:
-            raise ValueError(f"batch_size must be at least 1, got {self.batch_size}")
+            raise ConfigError(f"batch_size must be at least 1, got {self.batch_size}")
         if not 0 < self.max_chance_probability <= 1:
-            raise ValueError(
+            raise ConfigError(
                 f"max_chance_probability must be in (0, 1], got {self.max_chance_probability}"
             )
         if self.num_threads < 0:
-            raise ValueError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
+            raise ConfigError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
         check_device_name(self.device)
 
 
@@ -389,19 +390,19 @@ def prepare_target(path: Path, options: VerifyOptions, scratch: Path) -> tuple[P
     """
     if options.dry_run:
         target = scratch / path.name
-        colmap_io.copy_database(path, target)
-        journal = colmap_io.journal_path(path)
+        colmap.copy_database(path, target)
+        journal = colmap.journal_path(path)
         if journal.exists():
-            shutil.copyfile(journal, colmap_io.journal_path(target))
+            shutil.copyfile(journal, colmap.journal_path(target))
         return target, None
     if options.output is not None:
         if options.output.exists():
             raise DatabaseError(f"--output {options.output} exists; choose a new path")
-        colmap_io.copy_database(path, options.output)
+        colmap.copy_database(path, options.output)
         return options.output, None
     if not options.backup:
         return path, None
-    return path, str(colmap_io.backup_database(path))
+    return path, str(colmap.backup_database(path))
 
 
 def verify_database(
@@ -418,8 +419,8 @@ def verify_database(
     options = options or VerifyOptions()
     path = Path(path)
     start = time.perf_counter()
-    colmap_io.check_database(path)
-    colmap_io.check_keypoints(path)
+    colmap.check_database(path)
+    colmap.check_keypoints(path)
     device = resolve_device(options.device)
     model = load_model(options.weights, device)
     with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
@@ -432,7 +433,7 @@ def verify_database(
             device=str(device),
         )
         if options.overwrite and not options.dry_run:
-            colmap_io.reset_journal(target)
+            colmap.reset_journal(target)
         with ColmapDatabase(target) as db:
             run_batches(db, model, options, device, report, on_pair)
     report.seconds = time.perf_counter() - start
@@ -454,7 +455,7 @@ def run_batches(db, model, options, device, report, on_pair) -> None:
             results = verify_chunk(model, reader, chunk, options, device, on_pair, pool)
             if not options.dry_run:
                 items = [(p.image_id1, p.image_id2, g) for p, g in results]
-                colmap_io.append_journal(db.path, db.write_geometries(items))
+                colmap.append_journal(db.path, db.write_geometries(items))
             for pair, geometry in results:
                 report.matches += len(pair.matches)
                 if geometry is None:

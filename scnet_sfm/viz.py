@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from . import colmap_io
-from .geometry import rows_in
+from . import colmap
+from .errors import VizError
+from .two_view import rows_in
 
 APPLICATION_ID = "scnet-sfm"
 INLIER_COLOR = (40, 200, 60)
@@ -57,10 +58,6 @@ _JPEG_QUALITY = 85
 _LINE_WIDTH_POINTS = 0.75  # on-screen widths, independent of the zoom
 _KEYPOINT_RADIUS_POINTS = 1.5
 _IMAGE_CACHE_SIZE = 8  # decoded images kept; consecutive pairs mostly share one image
-
-
-class VizError(Exception):
-    """A recording cannot be made (rerun missing, no viewer to spawn)."""
 
 
 @dataclass
@@ -158,7 +155,7 @@ class ImageInfo:
 
 def image_infos(database: str | Path) -> dict[int, ImageInfo]:
     """Name and camera size of every image of a database, by image id (read-only)."""
-    with colmap_io.open_read_only(database) as reader:
+    with colmap.open_read_only(database) as reader:
         cameras = reader.cameras()
         return {
             image_id: ImageInfo(name, cameras[camera_id].width, cameras[camera_id].height)
@@ -269,7 +266,7 @@ class PairLogger:
         self._images = ImageSource(image_dir, max_image_side)
         from .verify import MIN_CORRESPONDENCES  # verify imports torch: only when logging
 
-        with colmap_io.open_read_only(database) as reader:
+        with colmap.open_read_only(database) as reader:
             total = reader.num_matched_pairs(MIN_CORRESPONDENCES)
         self.stride = math.ceil(total / max_pairs) if max_pairs and total else 0
         self.scored = 0

@@ -104,7 +104,7 @@ def labelled_pairs(scene: SyntheticScene) -> list[tuple[np.ndarray, np.ndarray]]
 
     The synthesizer's truth is exact, so true inliers get distance 0 and outliers 1.
     """
-    from scnet_sfm.colmap_io import ColmapDatabase
+    from scnet_sfm.colmap import ColmapDatabase
     from scnet_sfm.verify import PairReader
 
     pairs = []

@@ -10,8 +10,8 @@ import pytest
 from click.testing import CliRunner
 
 from scnet_sfm.cli import main
-from scnet_sfm.colmap_io import ColmapDatabase
-from scnet_sfm.data.dataset import DataError, PairDataset
+from scnet_sfm.colmap import ColmapDatabase
+from scnet_sfm.data.dataset import PairDataset
 from scnet_sfm.data.from_colmap import (
     SKIP_FEW_MATCHES,
     SKIP_UNREGISTERED,
@@ -19,7 +19,8 @@ from scnet_sfm.data.from_colmap import (
     export_colmap_pairs,
 )
 from scnet_sfm.data.oanet_hdf5 import convert_oanet, read_oanet
-from scnet_sfm.geometry_math import essential_from_pose, rotation_from_axis_angle
+from scnet_sfm.epipolar import essential_from_pose, rotation_from_axis_angle
+from scnet_sfm.errors import DataError
 from scnet_sfm.train import TrainConfig, fit
 from scnet_sfm.verify import PairReader
 

@@ -13,11 +13,11 @@ import pytest
 from click.testing import CliRunner
 from conftest import load_pipeline
 
-from scnet_sfm import colmap_io
+from scnet_sfm import colmap
 from scnet_sfm import evaluate as ev
 from scnet_sfm.cli import main
-from scnet_sfm.colmap_io import ColmapDatabase
-from scnet_sfm.geometry_math import rotation_from_axis_angle
+from scnet_sfm.colmap import ColmapDatabase
+from scnet_sfm.epipolar import rotation_from_axis_angle
 
 # --------------------------------------------------------------------------- fixtures
 
@@ -89,7 +89,7 @@ def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture
 def db_copy(scene, tmp_path) -> Path:
     path = tmp_path / "copy.db"
-    colmap_io.copy_database(scene["db"], path)
+    colmap.copy_database(scene["db"], path)
     return path
 
 
@@ -304,7 +304,7 @@ def test_read_only_access_leaves_the_database_byte_identical(scene, tmp_path):
     path = tmp_path / "db.db"
     shutil.copyfile(scene["db"], path)
     before = path.read_bytes()
-    with colmap_io.open_read_only(path) as reader:
+    with colmap.open_read_only(path) as reader:
         assert len(reader.matches()) == 15
         assert len(reader.inlier_matches()) == 15
         assert reader.cameras()[1].model == pycolmap.CameraModelId.PINHOLE
@@ -377,7 +377,7 @@ def test_benchmark_methods_write_evaluable_geometries(benchmark, scene, random_w
     rows = []
     for name, verify in benchmark.methods(options, logits).items():
         path = tmp_path / f"{name}.db"
-        colmap_io.copy_database(scene["db"], path)
+        colmap.copy_database(scene["db"], path)
         with ColmapDatabase(path) as db:  # start from no geometry, like a raw database
             db.write_geometries([(p.image_id1, p.image_id2, None) for p in db.raw_pairs()])
         verify(path)
@@ -385,7 +385,7 @@ def test_benchmark_methods_write_evaluable_geometries(benchmark, scene, random_w
         rows.append(benchmark.MethodResult("synthetic", "raw", name, 1.0, 2.0, scores, None))
         if name.startswith(("magsac", "colmap")):
             assert scores.verified_pairs == 15 and scores.precision > 0.95, name
-    with colmap_io.open_read_only(scene["db"]) as reader:
+    with colmap.open_read_only(scene["db"]) as reader:
         truths = ev.label_pairs(reader, gt, ev.EvaluateOptions())
     assert set(logits) == set(truths)  # the hybrid run kept every pair's logits
     assert len(ev.sweep_logit_threshold(truths, logits).f_score) == 41
@@ -422,7 +422,7 @@ def test_compare_weights_scores_colmap_and_each_weights_on_both_variants(
     (folder / "sparse").mkdir(parents=True)
     shutil.copytree(scene["model"], folder / "sparse" / "0")
     for name in ("raw.db", "colmap.db"):
-        colmap_io.copy_database(scene["db"], folder / name)
+        colmap.copy_database(scene["db"], folder / name)
     with ColmapDatabase(folder / "raw.db") as db:  # raw matches only, as pipelines build it
         db.write_geometries([(p.image_id1, p.image_id2, None) for p in db.raw_pairs()])
     compare = load_pipeline("compare_weights")

@@ -6,8 +6,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from scnet_sfm.colmap_io import ColmapDatabase
-from scnet_sfm.geometry import (
+from scnet_sfm.colmap import ColmapDatabase
+from scnet_sfm.epipolar import symmetric_epipolar_distance
+from scnet_sfm.two_view import (
     GeometryError,
     GeometryOptions,
     estimate_geometry,
@@ -16,7 +17,6 @@ from scnet_sfm.geometry import (
     is_verified,
     normalize_keypoints,
     sampson_error,
-    symmetric_epipolar_distance,
 )
 
 CONFIG = pycolmap.TwoViewGeometryConfiguration

@@ -14,11 +14,10 @@ from click.testing import CliRunner
 
 from scnet_sfm import mapping
 from scnet_sfm.cli import main
-from scnet_sfm.colmap_io import DatabaseError, open_read_only
-from scnet_sfm.config import ConfigError
+from scnet_sfm.colmap import open_read_only
+from scnet_sfm.errors import ConfigError, DatabaseError, MappingError
 from scnet_sfm.mapping import (
     ExtractionOptions,
-    MappingError,
     MatchingOptions,
     ReconstructOptions,
     RunOptions,

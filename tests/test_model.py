@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from scnet_sfm.config import ConfigError
 from scnet_sfm.data.synthetic import (
     SyntheticDatasetOptions,
     SyntheticPairOptions,
@@ -14,9 +13,10 @@ from scnet_sfm.data.synthetic import (
     random_pair,
     sample_pair_options,
 )
+from scnet_sfm.errors import ConfigError, WeightsError
 from scnet_sfm.model import SCNet, SCNetConfig, weighted_eight_point
 from scnet_sfm.model.loss import LossConfig, scnet_loss
-from scnet_sfm.model.weights import WeightsError, load_weights, save_weights
+from scnet_sfm.model.weights import load_weights, save_weights
 
 TINY = SCNetConfig.preset("tiny")
 

@@ -10,7 +10,6 @@ import pytest
 from click.testing import CliRunner
 
 from scnet_sfm.cli import main
-from scnet_sfm.config import ConfigError
 from scnet_sfm.data.dataset import PairDataset
 from scnet_sfm.data.rendered import (
     WRONG_MATCH_DISTANCE,
@@ -25,8 +24,8 @@ from scnet_sfm.data.rendered import (
     transfer_errors,
     write_rendered,
 )
-from scnet_sfm.geometry import symmetric_epipolar_distance
-from scnet_sfm.geometry_math import rotation_from_axis_angle
+from scnet_sfm.epipolar import rotation_from_axis_angle, symmetric_epipolar_distance
+from scnet_sfm.errors import ConfigError
 
 SMALL = RenderOptions(image_size=(320, 240), max_num_features=1024)
 

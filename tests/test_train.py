@@ -16,10 +16,8 @@ from click.testing import CliRunner
 from conftest import load_pipeline
 from safetensors.torch import load_file
 
-from scnet_sfm.config import ConfigError
 from scnet_sfm.data.dataset import (
     PAD_DISTANCE,
-    DataError,
     PairDataset,
     PairRecord,
     PairSample,
@@ -29,8 +27,9 @@ from scnet_sfm.data.dataset import (
     write_synthetic,
 )
 from scnet_sfm.data.synthetic import SyntheticDatasetOptions
+from scnet_sfm.errors import ConfigError, DataError, WeightsError
 from scnet_sfm.model.scnet import SCNet
-from scnet_sfm.model.weights import WeightsError, read_metadata, save_weights
+from scnet_sfm.model.weights import read_metadata, save_weights
 from scnet_sfm.train import (
     TrainConfig,
     fit,

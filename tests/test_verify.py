@@ -19,7 +19,7 @@ import pytest
 from click.testing import CliRunner
 
 from scnet_sfm.cli import main
-from scnet_sfm.colmap_io import ColmapDatabase, journal_path
+from scnet_sfm.colmap import ColmapDatabase, journal_path
 from scnet_sfm.verify import VerifyOptions, verify_database
 
 
@@ -300,7 +300,7 @@ def test_verify_yaml_presets_load(name):
 
 
 def test_verify_options_reject_unknown_keys():
-    from scnet_sfm.config import ConfigError
+    from scnet_sfm.errors import ConfigError
 
     with pytest.raises(ConfigError, match="unknown VerifyOptions key"):
         VerifyOptions.from_dict({"moed": "hybrid"})
@@ -358,7 +358,7 @@ class _Cameras:
 
 
 def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
-    from scnet_sfm.colmap_io import ImagePair
+    from scnet_sfm.colmap import ImagePair
     from scnet_sfm.verify import PairInput, decide_geometry
 
     camera, keypoints1, keypoints2, kinds = _facade_pair()
@@ -392,7 +392,7 @@ def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
 
 
 def _pair_input(keypoints1, keypoints2):
-    from scnet_sfm.colmap_io import ImagePair
+    from scnet_sfm.colmap import ImagePair
     from scnet_sfm.verify import PairInput
 
     count = len(keypoints1)
@@ -434,7 +434,7 @@ def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_p
 
 
 def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies():
-    from scnet_sfm.geometry import chance_log10_probability
+    from scnet_sfm.two_view import chance_log10_probability
 
     camera = pycolmap.Camera(
         model="SIMPLE_PINHOLE", width=640, height=480, params=[600.0, 320.0, 240.0]
@@ -481,7 +481,7 @@ def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_
 
 
 def test_a_geometry_without_a_model_explains_exactly_its_own_inliers():
-    from scnet_sfm.geometry import consistent_matches
+    from scnet_sfm.two_view import consistent_matches
 
     # COLMAP stores WATERMARK pairs (a static overlay) with inliers but no F or H.
     geometry = pycolmap.TwoViewGeometry()

@@ -39,16 +39,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..errors import DataError
 from .synthetic import SyntheticDatasetOptions, random_training_pair
 
 FORMAT = "scnet-sfm-pairs"
 VERSION = 1
 # Distance given to padded entries: far above any inlier threshold, finite so no NaN can arise.
 PAD_DISTANCE = 1.0
-
-
-class DataError(ValueError):
-    """A pairs file or record that does not follow the layout."""
 
 
 @dataclass(frozen=True)

@@ -28,12 +28,12 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .. import colmap_io
-from ..colmap_io import ColmapDatabase, ImagePair
-from ..geometry import symmetric_epipolar_distance
-from ..geometry_math import essential_from_pose
+from .. import colmap
+from ..colmap import ColmapDatabase, ImagePair
+from ..data.dataset import PAD_DISTANCE, PairRecord, write_pairs
+from ..epipolar import essential_from_pose, symmetric_epipolar_distance
+from ..errors import DataError
 from ..verify import MIN_CORRESPONDENCES, PairReader
-from .dataset import PAD_DISTANCE, DataError, PairRecord, write_pairs
 
 # A relative translation shorter than this (in model units) has no direction to label with.
 MIN_BASELINE = 1e-9
@@ -210,8 +210,8 @@ def export_colmap_pairs(
     start = time.perf_counter()
     if output.exists() and not options.overwrite:
         raise DataError(f"{output} exists; pass --overwrite to replace it")
-    colmap_io.check_database(database)
-    colmap_io.check_keypoints(database)
+    colmap.check_database(database)
+    colmap.check_keypoints(database)
     model = load_model(model_dir)
     source = options.source or database.resolve().parent.name
     report = ExportReport(output=str(output))

@@ -21,8 +21,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..geometry_math import essential_from_pose
-from .dataset import DataError, PairRecord, write_pairs
+from ..data.dataset import PairRecord, write_pairs
+from ..epipolar import essential_from_pose
+from ..errors import DataError
 
 REQUIRED_GROUPS = ("xs", "ys", "Rs", "ts")
 

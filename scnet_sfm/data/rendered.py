@@ -51,16 +51,18 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from ..config import ConfigError, apply_overrides, from_mapping, load_yaml
-from ..geometry import normalize_keypoints, symmetric_epipolar_distance
-from ..geometry_math import (
+from ..config import apply_overrides, from_mapping, load_yaml
+from ..data.dataset import PairDataset, PairRecord, concatenate_pairs, read_file_attrs, write_pairs
+from ..epipolar import (
     COLMAP_FOCAL_GUESS,
     essential_from_pose,
     essential_in_intrinsics,
     rotation_from_axis_angle,
+    symmetric_epipolar_distance,
 )
+from ..errors import ConfigError
 from ..mapping import ExtractionOptions, MatchingOptions
-from .dataset import PairDataset, PairRecord, concatenate_pairs, read_file_attrs, write_pairs
+from ..two_view import normalize_keypoints
 
 # Distance of a match the exact correspondence proves wrong: far above the 1e-4 threshold and
 # equal to the padding distance, so it weighs like any clear outlier.

@@ -25,14 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ConfigError
-from ..geometry import symmetric_epipolar_distance
-from ..geometry_math import (
+from ..epipolar import (
     COLMAP_FOCAL_GUESS,
     essential_from_pose,
     essential_in_intrinsics,
     rotation_from_axis_angle,
+    symmetric_epipolar_distance,
 )
+from ..errors import ConfigError
 
 # Pose draws before giving up on a scene whose views barely overlap (never reached in practice:
 # even a 0.3 field of view at 30 degrees of rotation keeps a few percent of points visible).

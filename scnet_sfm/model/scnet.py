@@ -16,7 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import ConfigError, from_mapping
+from ..config import from_mapping
+from ..errors import ConfigError
 
 # --------------------------------------------------------------------------------------------
 # Configuration

@@ -13,13 +13,10 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from ..errors import WeightsError
 from .scnet import SCNet, SCNetConfig
 
 DEFAULT_WEIGHTS = "scnet-small.safetensors"
-
-
-class WeightsError(Exception):
-    """A weights file that cannot be used: missing, corrupt, or for another architecture."""
 
 
 def save_weights(model: SCNet, path: str | Path, metadata: dict | None = None) -> Path:

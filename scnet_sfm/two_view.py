@@ -1,4 +1,5 @@
-"""Two-view geometry through pycolmap: normalization, epipolar errors, E/F/H estimation.
+"""Two-view geometry through pycolmap and OpenCV: normalization, E/F/H estimation, consistency,
+the chance-consensus test.
 
 Estimation always goes through ``pycolmap.estimate_two_view_geometry`` so that the
 configuration (CALIBRATED, UNCALIBRATED, PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC, WATERMARK,
@@ -20,15 +21,14 @@ import numpy as np
 import pycolmap
 from scipy.stats import binom
 
+from .epipolar import as_points, sampson_error
+from .errors import GeometryError
+
 _CONFIG = pycolmap.TwoViewGeometryConfiguration
 # What COLMAP's estimator returns when it found no usable model.
 _FAILED_CONFIGS = (_CONFIG.UNDEFINED, _CONFIG.DEGENERATE)
 # Configurations whose model is the homography H (no usable epipolar geometry).
 _HOMOGRAPHY_CONFIGS = (_CONFIG.PLANAR, _CONFIG.PANORAMIC, _CONFIG.PLANAR_OR_PANORAMIC)
-
-
-class GeometryError(ValueError):
-    """Arrays handed to a geometry function do not have the documented shapes or ranges."""
 
 
 @dataclass(frozen=True)
@@ -92,64 +92,8 @@ def normalize_keypoints(camera: pycolmap.Camera, points: np.ndarray) -> np.ndarr
         (N, 2) float64 normalized coordinates. Rows where pycolmap's undistortion fails are
         NaN; they are kept so that rows stay aligned with the input: mask them.
     """
-    points = _as_points(points, "points")
+    points = as_points(points, "points")
     return np.asarray(camera.cam_from_img(points), dtype=np.float64).reshape(-1, 2)
-
-
-def sampson_error(matrix: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distance of correspondences to an essential or fundamental matrix.
-
-    Args:
-        matrix: (3, 3) E (with normalized x1, x2) or F (with pixel x1, x2), x2^T M x1 = 0.
-        x1: (N, 2) points in the first image.
-        x2: (N, 2) points in the second image.
-
-    Returns:
-        (N,) float64 squared distances, in the units of the points squared.
-    """
-    line2, line1, residual = _epipolar_terms(matrix, x1, x2)
-    denominator = line2[:, 0] ** 2 + line2[:, 1] ** 2 + line1[:, 0] ** 2 + line1[:, 1] ** 2
-    return residual**2 / denominator
-
-
-def symmetric_epipolar_distance(matrix: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared symmetric epipolar distance, as OANet/SC-Net compute their labels.
-
-    A correspondence is a ground-truth inlier when this is below 1e-4 with E and normalized
-    coordinates. The small constant keeps points on an epipole finite, as in OANet.
-
-    Args:
-        matrix: (3, 3) E or F with x2^T M x1 = 0.
-        x1: (N, 2) points in the first image.
-        x2: (N, 2) points in the second image.
-
-    Returns:
-        (N,) float64: residual^2 * (1 / |l2|^2 + 1 / |l1|^2), l2 = M x1 and l1 = M^T x2
-        restricted to their first two components.
-    """
-    line2, line1, residual = _epipolar_terms(matrix, x1, x2)
-    inverse2 = 1.0 / (line2[:, 0] ** 2 + line2[:, 1] ** 2 + 1e-15)
-    inverse1 = 1.0 / (line1[:, 0] ** 2 + line1[:, 1] ** 2 + 1e-15)
-    return residual**2 * (inverse2 + inverse1)
-
-
-def _epipolar_terms(
-    matrix: np.ndarray, x1: np.ndarray, x2: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Epipolar lines M x1 (N, 3) in image 2, M^T x2 (N, 3) in image 1, residuals (N,)."""
-    matrix = np.asarray(matrix, dtype=np.float64)
-    if matrix.shape != (3, 3):
-        raise GeometryError(f"expected a (3, 3) matrix, got shape {matrix.shape}")
-    x1 = _as_points(x1, "x1")
-    x2 = _as_points(x2, "x2")
-    if len(x1) != len(x2):
-        raise GeometryError(f"x1 and x2 must have as many rows, got {len(x1)} and {len(x2)}")
-    homogeneous1 = np.column_stack([x1, np.ones(len(x1))])
-    homogeneous2 = np.column_stack([x2, np.ones(len(x2))])
-    line2 = homogeneous1 @ matrix.T
-    line1 = homogeneous2 @ matrix
-    residual = np.sum(homogeneous2 * line2, axis=1)
-    return line2, line1, residual
 
 
 def estimate_geometry(
@@ -175,8 +119,8 @@ def estimate_geometry(
         ``matches``) and, unless estimation failed, cam2_from_cam1.
     """
     options = options or GeometryOptions()
-    points1 = _as_points(points1, "points1")
-    points2 = _as_points(points2, "points2")
+    points1 = as_points(points1, "points1")
+    points2 = as_points(points2, "points2")
     matches = _as_matches(matches, len(points1), len(points2))
     return pycolmap.estimate_two_view_geometry(
         camera1, points1, camera2, points2, matches, options.to_pycolmap()
@@ -234,8 +178,8 @@ def prosac_fundamental_inliers(
         (M,) bool mask over ``ranked_matches``; all False when no model was found.
     """
     options = options or GeometryOptions()
-    points1 = _as_points(points1, "points1")
-    points2 = _as_points(points2, "points2")
+    points1 = as_points(points1, "points1")
+    points2 = as_points(points2, "points2")
     ranked_matches = _as_matches(ranked_matches, len(points1), len(points2)).astype(np.int64)
     found = np.zeros(len(ranked_matches), dtype=bool)
     if len(ranked_matches) < 8:
@@ -277,8 +221,8 @@ def consistent_matches(
         (M,) bool mask over ``matches``.
     """
     matches = _as_matches(matches, len(points1), len(points2))
-    x1 = _as_points(points1, "points1")[matches[:, 0]]
-    x2 = _as_points(points2, "points2")[matches[:, 1]]
+    x1 = as_points(points1, "points1")[matches[:, 0]]
+    x2 = as_points(points2, "points2")[matches[:, 1]]
     if geometry.config in _HOMOGRAPHY_CONFIGS:
         projected = np.column_stack([x1, np.ones(len(x1))]) @ np.asarray(geometry.H).T
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -374,13 +318,6 @@ def is_verified(geometry: pycolmap.TwoViewGeometry, options: GeometryOptions | N
         geometry.config not in _FAILED_CONFIGS
         and len(geometry.inlier_matches) >= options.min_num_inliers
     )
-
-
-def _as_points(points: np.ndarray, name: str) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 2:
-        raise GeometryError(f"{name} must have shape (N, 2), got {points.shape}")
-    return np.ascontiguousarray(points)
 
 
 def _as_matches(matches: np.ndarray, num_points1: int, num_points2: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""colmap_io: validation without side effects, copies, reading, writing, journal, kill safety."""
+"""colmap: validation without side effects, copies, reading, writing, journal, kill safety."""
 
 from __future__ import annotations
 
@@ -14,9 +14,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from scnet_sfm.colmap_io import (
+from scnet_sfm.colmap import (
     ColmapDatabase,
-    DatabaseError,
     PairVerdict,
     append_journal,
     backup_database,
@@ -26,6 +25,7 @@ from scnet_sfm.colmap_io import (
     load_journal,
     reset_journal,
 )
+from scnet_sfm.errors import DatabaseError
 
 CONFIG = pycolmap.TwoViewGeometryConfiguration
 
@@ -182,7 +182,7 @@ def test_copy_database(synthetic_scene, tmp_path):
 
 
 def test_fresh_copy_replaces_a_copy_and_its_sidecars(synthetic_scene, tmp_path):
-    from scnet_sfm.colmap_io import fresh_copy
+    from scnet_sfm.colmap import fresh_copy
 
     copy = tmp_path / "run[1].db"  # glob characters in the name must not matter
     copy.write_bytes(b"old verified copy")
@@ -392,7 +392,7 @@ WRITER_SCRIPT = textwrap.dedent(
     import sys
     import numpy as np
     import pycolmap
-    from scnet_sfm.colmap_io import ColmapDatabase, append_journal
+    from scnet_sfm.colmap import ColmapDatabase, append_journal
 
     with ColmapDatabase(sys.argv[1]) as db:
         pairs = db.raw_pairs()

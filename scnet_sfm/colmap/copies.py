@@ -1,0 +1,79 @@
+"""Backups and copies of a database, WAL sidecars included, made through sqlite3."""
+
+from __future__ import annotations
+
+import glob
+import os
+import sqlite3
+from collections.abc import Iterator
+from pathlib import Path
+
+from ..errors import DatabaseError
+from .validate import check_is_sqlite_file, read_only_connection
+
+
+def backup_database(
+    path: str | os.PathLike[str], backup_path: str | os.PathLike[str] | None = None
+) -> Path:
+    """Copy the database to a backup that overwrites nothing, and return the backup's path.
+
+    The backup goes to ``backup_path`` (default ``<path>.bak``); if that exists, to the first
+    free name among ``<backup_path>1``, ``<backup_path>2``, ... The copy is consistent even
+    while the database has an un-checkpointed WAL (sqlite3's online backup API).
+    """
+    path = Path(path)
+    base = Path(backup_path) if backup_path is not None else Path(f"{path}.bak")
+    target = next(
+        candidate
+        for candidate in (Path(f"{base}{suffix}") for suffix in _numbered_suffixes())
+        if not candidate.exists()
+    )
+    _sqlite_copy(path, target)
+    return target
+
+
+def copy_database(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """Copy a database to ``dst`` consistently (WAL included); ``dst`` must not exist."""
+    dst = Path(dst)
+    if dst.exists():
+        raise DatabaseError(f"{dst} already exists; remove it or choose another output path")
+    _sqlite_copy(Path(src), dst)
+
+
+def fresh_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """Copy a database to ``dst`` after removing ``dst`` and its sidecars (journal, WAL,
+    evaluation cache: every file whose name starts with ``dst``'s), so that a benchmark's
+    verified copy starts from the raw database with nothing of an earlier run left."""
+    dst = Path(dst)
+    for stale in dst.parent.glob(f"{glob.escape(dst.name)}*"):
+        stale.unlink()
+    copy_database(src, dst)
+
+
+def _numbered_suffixes() -> Iterator[str]:
+    yield ""
+    number = 1
+    while True:
+        yield str(number)
+        number += 1
+
+
+def _sqlite_copy(src: Path, dst: Path) -> None:
+    check_is_sqlite_file(src)
+    # Copy under a temporary name first so that a crash never leaves a partial copy at dst.
+    partial = dst.with_name(f"{dst.name}.partial")
+    partial.unlink(missing_ok=True)
+    try:
+        with read_only_connection(src) as source:
+            target = sqlite3.connect(partial)
+            try:
+                source.backup(target)
+            finally:
+                target.close()  # last connection: folds the copy's WAL into the file
+        with partial.open("rb") as file:
+            os.fsync(file.fileno())
+        os.replace(partial, dst)
+    except sqlite3.Error as error:
+        raise DatabaseError(f"cannot copy {src} to {dst}: {error}") from error
+    finally:
+        partial.unlink(missing_ok=True)

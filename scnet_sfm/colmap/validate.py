@@ -1,0 +1,162 @@
+"""Checks that a file is a usable COLMAP database, made with sqlite3 so that they change nothing."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sqlite3
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from ..errors import DatabaseError
+
+REQUIRED_TABLES = ("cameras", "images", "keypoints", "matches", "two_view_geometries")
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+# Long enough to ride out a COLMAP commit in progress, short enough not to hang a CLI call.
+LOCK_TIMEOUT_S = 0.5
+
+
+def check_database(path: str | os.PathLike[str], *, writable: bool = True) -> None:
+    """Raise DatabaseError unless ``path`` is a COLMAP database with matches.
+
+    The file is left byte-identical and no -wal/-shm file is left behind that was not there
+    before. With ``writable`` the database must also accept a write transaction now, i.e.
+    no other process (COLMAP) holds its write lock and the file is not read-only.
+    """
+    path = Path(path)
+    check_is_sqlite_file(path)
+    try:
+        with read_only_connection(path) as connection:
+            check_colmap_schema(connection, path)
+            _check_has_matches(connection, path)
+            # Probing while the read-only connection is open keeps the probe from being the
+            # last connection, which would checkpoint a leftover WAL into the file on close.
+            if writable:
+                _check_write_lock_free(path)
+    except sqlite3.Error as error:
+        raise DatabaseError(f"cannot use {path} as a COLMAP database: {error}") from error
+
+
+def check_keypoints(path: str | os.PathLike[str]) -> None:
+    """Raise DatabaseError unless every matched image has finite keypoints.
+
+    Read with a read-only sqlite3 connection before pycolmap opens the file, so that bad
+    input leaves the database byte-identical (pycolmap writes the header on open). Keypoints
+    are stored as ``rows x cols`` float32 blobs; only the x, y columns are checked.
+    """
+    path = Path(path)
+    with read_only_connection(path) as connection:
+        pair_ids = [
+            row[0] for row in connection.execute("SELECT pair_id FROM matches WHERE rows > 0")
+        ]
+        matched = {i for pair_id in pair_ids for i in pycolmap.pair_id_to_image_pair(pair_id)}
+        names = dict(connection.execute("SELECT image_id, name FROM images"))
+        found = set()
+        for image_id, rows, cols, data in connection.execute(
+            "SELECT image_id, rows, cols, data FROM keypoints"
+        ):
+            if image_id not in matched or not rows:
+                continue
+            found.add(image_id)
+            points = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:, :2]
+            if not np.isfinite(points).all():
+                raise DatabaseError(
+                    f"{path}: image {names.get(image_id, image_id)!r} has NaN or infinite "
+                    "keypoints; re-run feature extraction for it"
+                )
+    missing = sorted(matched - found)
+    if missing:
+        shown = ", ".join(repr(names.get(i, i)) for i in missing[:3])
+        raise DatabaseError(
+            f"{path}: {len(missing)} matched image(s) have no keypoints ({shown}); "
+            "re-run feature extraction"
+        )
+
+
+def check_is_sqlite_file(path: Path) -> None:
+    if not path.exists():
+        raise DatabaseError(f"database not found: {path}")
+    if path.is_dir():
+        raise DatabaseError(f"{path} is a directory; pass the COLMAP database file inside it")
+    try:
+        with path.open("rb") as file:
+            header = file.read(len(_SQLITE_MAGIC))
+    except OSError as error:
+        raise DatabaseError(f"cannot read {path}: {error.strerror}") from error
+    if header != _SQLITE_MAGIC:
+        raise DatabaseError(f"{path} is not an SQLite file, so not a COLMAP database")
+
+
+def check_colmap_schema(connection: sqlite3.Connection, path: Path) -> None:
+    rows = connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()
+    missing = sorted(set(REQUIRED_TABLES) - {name for (name,) in rows})
+    if missing:
+        raise DatabaseError(
+            f"{path} is an SQLite file but not a COLMAP database "
+            f"(missing tables: {', '.join(missing)})"
+        )
+
+
+def _check_has_matches(connection: sqlite3.Connection, path: Path) -> None:
+    if connection.execute("SELECT 1 FROM matches WHERE rows > 0 LIMIT 1").fetchone() is None:
+        raise DatabaseError(
+            f"{path} has no matches; run COLMAP feature matching on it first "
+            "(e.g. colmap exhaustive_matcher)"
+        )
+
+
+def _check_write_lock_free(path: Path) -> None:
+    # BEGIN IMMEDIATE takes the write lock without writing anything; ROLLBACK releases it.
+    probe = sqlite3.connect(path, timeout=LOCK_TIMEOUT_S, isolation_level=None)
+    try:
+        probe.execute("BEGIN IMMEDIATE")
+        probe.execute("ROLLBACK")
+    except sqlite3.OperationalError as error:
+        message = str(error)
+        if "locked" in message or "busy" in message:
+            raise DatabaseError(
+                f"{path} is locked by another process (is COLMAP still running on it?); "
+                "wait for it to finish and retry"
+            ) from error
+        if "readonly" in message:
+            raise DatabaseError(f"{path} is read-only; work on a writable copy") from error
+        raise
+    finally:
+        probe.close()
+
+
+@contextlib.contextmanager
+def read_only_connection(path: Path) -> Iterator[sqlite3.Connection]:
+    """A read-only sqlite3 connection that leaves no new -wal/-shm file behind.
+
+    Reading a WAL database creates its -wal/-shm files, and a read-only connection cannot
+    remove them. If they did not exist before, a plain connection is opened after the read:
+    as the last connection it checkpoints the (empty) WAL and deletes both files.
+    """
+    sidecars = wal_sidecars(path)
+    had_sidecars = any(sidecar.exists() for sidecar in sidecars)
+    connection = sqlite3.connect(
+        f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=LOCK_TIMEOUT_S
+    )
+    try:
+        yield connection
+    finally:
+        connection.close()
+        if not had_sidecars and any(sidecar.exists() for sidecar in sidecars):
+            _close_wal(path)
+
+
+def _close_wal(path: Path) -> None:
+    cleaner = sqlite3.connect(path, timeout=LOCK_TIMEOUT_S)
+    try:
+        cleaner.execute("PRAGMA schema_version").fetchone()  # opens the WAL, so close ends it
+    finally:
+        cleaner.close()
+
+
+def wal_sidecars(path: Path) -> tuple[Path, Path]:
+    return Path(f"{path}-wal"), Path(f"{path}-shm")
