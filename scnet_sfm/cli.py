@@ -125,7 +125,8 @@ def verify(
 ) -> None:
     """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries."""
     from .two_view import GeometryOptions
-    from .verify import VerifyOptions, verify_database
+    from .verify import verify_database
+    from .verify.decide import VerifyOptions
     from .viz import pair_logger, recording
 
     options = VerifyOptions(

@@ -684,8 +684,8 @@ def score_raw_matches(
     """
     from .colmap import ColmapDatabase
     from .device import resolve_device
-    from .verify import MIN_CORRESPONDENCES, PairReader, batches, load_model
-    from .verify import score_pairs as score_batch
+    from .inputs import MIN_CORRESPONDENCES, PairReader, batches
+    from .verify.predict import load_model, predict_logits
 
     torch_device = resolve_device(device)
     model = load_model(weights, torch_device)
@@ -699,7 +699,7 @@ def score_raw_matches(
             for chunk in batches(pairs, batch_size):
                 inputs = [reader.read(pair) for pair in chunk]
                 for item, pair_logits in zip(
-                    inputs, score_batch(model, inputs, torch_device), strict=True
+                    inputs, predict_logits(model, inputs, torch_device), strict=True
                 ):
                     logits[item.pair.pair_id] = np.where(item.valid, pair_logits, -np.inf)
     return logits

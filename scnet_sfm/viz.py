@@ -45,6 +45,7 @@ import numpy as np
 
 from . import colmap
 from .errors import VizError
+from .inputs import MIN_CORRESPONDENCES
 from .two_view import rows_in
 
 APPLICATION_ID = "scnet-sfm"
@@ -264,8 +265,6 @@ class PairLogger:
         self._stream = opened.stream
         self._infos = image_infos(database)
         self._images = ImageSource(image_dir, max_image_side)
-        from .verify import MIN_CORRESPONDENCES  # verify imports torch: only when logging
-
         with colmap.open_read_only(database) as reader:
             total = reader.num_matched_pairs(MIN_CORRESPONDENCES)
         self.stride = math.ceil(total / max_pairs) if max_pairs and total else 0

@@ -105,7 +105,7 @@ def labelled_pairs(scene: SyntheticScene) -> list[tuple[np.ndarray, np.ndarray]]
     The synthesizer's truth is exact, so true inliers get distance 0 and outliers 1.
     """
     from scnet_sfm.colmap import ColmapDatabase
-    from scnet_sfm.verify import PairReader
+    from scnet_sfm.inputs import PairReader
 
     pairs = []
     with ColmapDatabase(scene.database_path) as db:

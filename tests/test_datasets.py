@@ -21,8 +21,8 @@ from scnet_sfm.data.from_colmap import (
 from scnet_sfm.data.oanet_hdf5 import convert_oanet, read_oanet
 from scnet_sfm.epipolar import essential_from_pose, rotation_from_axis_angle
 from scnet_sfm.errors import DataError
+from scnet_sfm.inputs import PairReader
 from scnet_sfm.train import TrainConfig, fit
-from scnet_sfm.verify import PairReader
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 

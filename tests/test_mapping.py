@@ -27,7 +27,7 @@ from scnet_sfm.mapping import (
     reconstruct,
     run,
 )
-from scnet_sfm.verify import VerifyOptions
+from scnet_sfm.verify.decide import VerifyOptions
 
 NUM_IMAGES = 6
 # The synthetic camera: 640 x 480 SIMPLE_RADIAL without distortion.

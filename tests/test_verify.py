@@ -20,7 +20,8 @@ from click.testing import CliRunner
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, journal_path
-from scnet_sfm.verify import VerifyOptions, verify_database
+from scnet_sfm.verify import verify_database
+from scnet_sfm.verify.decide import VerifyOptions
 
 
 def digest(path: Path) -> str:
@@ -359,7 +360,8 @@ class _Cameras:
 
 def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
     from scnet_sfm.colmap import ImagePair
-    from scnet_sfm.verify import PairInput, decide_geometry
+    from scnet_sfm.inputs import PairInput
+    from scnet_sfm.verify.decide import decide
 
     camera, keypoints1, keypoints2, kinds = _facade_pair()
     matches = np.repeat(np.arange(len(kinds), dtype=np.uint32)[:, None], 2, axis=1)
@@ -373,7 +375,7 @@ def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
     )
     # The network is sure of the facade only: pruning leaves a planar-looking set.
     logits = np.where(kinds == "plane", 5.0, -5.0)
-    geometry = decide_geometry(_Cameras(camera), item, logits, VerifyOptions(mode="hybrid"))
+    geometry = decide(_Cameras(camera), item, logits, VerifyOptions(mode="hybrid"))
     inliers = np.asarray(geometry.inlier_matches)[:, 0]
     assert geometry.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
     assert (kinds[inliers] == "off").sum() > 0.95 * 180
@@ -387,13 +389,13 @@ def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
         keypoints1,
         keypoints2,
     )
-    geometry = decide_geometry(_Cameras(camera), item, logits[facade], VerifyOptions())
+    geometry = decide(_Cameras(camera), item, logits[facade], VerifyOptions())
     assert geometry.config == pycolmap.TwoViewGeometryConfiguration.PLANAR
 
 
 def _pair_input(keypoints1, keypoints2):
     from scnet_sfm.colmap import ImagePair
-    from scnet_sfm.verify import PairInput
+    from scnet_sfm.inputs import PairInput
 
     count = len(keypoints1)
     matches = np.repeat(np.arange(count, dtype=np.uint32)[:, None], 2, axis=1)
@@ -404,7 +406,7 @@ def _pair_input(keypoints1, keypoints2):
 
 
 def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_pair():
-    from scnet_sfm.verify import decide_geometry
+    from scnet_sfm.verify.decide import decide
 
     camera = pycolmap.Camera(
         model="SIMPLE_PINHOLE", width=640, height=480, params=[600.0, 320.0, 240.0]
@@ -416,8 +418,8 @@ def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_p
     item = _pair_input(noise[:, :2], noise[:, 2:])
     logits = np.zeros(600)  # an unsure network: every match reaches the estimator
     off = VerifyOptions(max_chance_probability=1.0)
-    assert decide_geometry(_Cameras(camera), item, logits, off) is not None
-    assert decide_geometry(_Cameras(camera), item, logits, VerifyOptions()) is None
+    assert decide(_Cameras(camera), item, logits, off) is not None
+    assert decide(_Cameras(camera), item, logits, VerifyOptions()) is None
     # A real pair with 10 % inliers (60 of 600) is far beyond chance and stays verified.
     points = np.c_[rng.uniform(-2, 2, (60, 2)), rng.uniform(6, 10, 60)]
     cam2_from_world = pycolmap.Rigid3d(
@@ -428,7 +430,7 @@ def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_p
     item = _pair_input(np.vstack([true1, noise[60:, :2]]), np.vstack([true2, noise[60:, 2:]]))
     # The network keeps the true matches and 50 outliers; recollection counts all 600.
     logits = np.r_[np.full(60, 3.0), np.full(50, -1.0), np.full(490, -5.0)]
-    geometry = decide_geometry(_Cameras(camera), item, logits, VerifyOptions())
+    geometry = decide(_Cameras(camera), item, logits, VerifyOptions())
     assert geometry is not None
     assert np.isin(np.arange(60), np.asarray(geometry.inlier_matches)[:, 0]).mean() > 0.9
 
@@ -451,7 +453,7 @@ def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies()
 
 
 def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_is_right():
-    from scnet_sfm.verify import decide_geometry, pruned_hypothesis
+    from scnet_sfm.verify.decide import decide, pruned_hypothesis
 
     camera = pycolmap.Camera(
         model="SIMPLE_PINHOLE", width=1600, height=1200, params=[1400.0, 800.0, 600.0]
@@ -472,11 +474,11 @@ def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_
     pruned = pruned_hypothesis(inputs, item, logits, VerifyOptions())
     found_by_cut = 0 if pruned is None else np.isin(np.arange(80), pruned.inlier_matches).mean()
     assert found_by_cut < 0.5
-    geometry = decide_geometry(_Cameras(camera), item, logits, VerifyOptions())
+    geometry = decide(_Cameras(camera), item, logits, VerifyOptions())
     inliers = np.asarray(geometry.inlier_matches)[:, 0]
     assert np.isin(np.arange(80), inliers).mean() > 0.95
     # Seeded: the same pair gets the same geometry again (resume, re-runs).
-    again = decide_geometry(_Cameras(camera), item, logits, VerifyOptions())
+    again = decide(_Cameras(camera), item, logits, VerifyOptions())
     assert np.array_equal(np.asarray(again.inlier_matches), np.asarray(geometry.inlier_matches))
 
 

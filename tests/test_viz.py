@@ -9,7 +9,8 @@ from click.testing import CliRunner
 
 from scnet_sfm import viz
 from scnet_sfm.cli import main
-from scnet_sfm.verify import VerifyOptions, verify_database
+from scnet_sfm.verify import verify_database
+from scnet_sfm.verify.decide import VerifyOptions
 
 pytest.importorskip("rerun")  # rerun-sdk needs Python >= 3.11
 

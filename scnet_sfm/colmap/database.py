@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import functools
 import os
-from collections import OrderedDict
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,8 +60,10 @@ class ColmapDatabase:
         if keypoint_cache_size < 1:
             raise DatabaseError(f"keypoint_cache_size must be >= 1, got {keypoint_cache_size}")
         self.path = Path(path)
-        self._keypoint_cache_size = keypoint_cache_size
-        self._keypoints: OrderedDict[int, np.ndarray] = OrderedDict()
+        # Pairs share images: each image's keypoints are read once while it is in use.
+        self._cached_keypoints = functools.lru_cache(maxsize=keypoint_cache_size)(
+            self._read_keypoints
+        )
         self._handle: pycolmap.Database | None = None
         self._cameras: dict[int, pycolmap.Camera] | None = None
         self._images: dict[int, pycolmap.Image] | None = None
@@ -113,15 +115,11 @@ class ColmapDatabase:
         COLMAP's convention: the centre of the top-left pixel is (0.5, 0.5). Only the first two
         stored columns are returned (the others hold the affine shape).
         """
-        cached = self._keypoints.get(image_id)
-        if cached is not None:
-            self._keypoints.move_to_end(image_id)
-            return cached
+        return self._cached_keypoints(image_id)
+
+    def _read_keypoints(self, image_id: int) -> np.ndarray:
         points = np.array(self._database.read_keypoints(image_id)[:, :2], dtype=np.float64)
         points.setflags(write=False)  # shared through the cache
-        self._keypoints[image_id] = points
-        if len(self._keypoints) > self._keypoint_cache_size:
-            self._keypoints.popitem(last=False)
         return points
 
     def num_matches(self) -> dict[int, int]:

@@ -33,7 +33,7 @@ from ..colmap import ColmapDatabase, ImagePair
 from ..data.dataset import PAD_DISTANCE, PairRecord, write_pairs
 from ..epipolar import essential_from_pose, symmetric_epipolar_distance
 from ..errors import DataError
-from ..verify import MIN_CORRESPONDENCES, PairReader
+from ..inputs import MIN_CORRESPONDENCES, PairReader
 
 # A relative translation shorter than this (in model units) has no direction to label with.
 MIN_BASELINE = 1e-9

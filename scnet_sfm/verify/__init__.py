@@ -1,0 +1,199 @@
+"""SC-Net verification of a COLMAP database: raw matches in, two-view geometries out.
+
+``verify_database(path, VerifyOptions()) -> VerifyReport`` reads every matched pair, scores its
+matches with SC-Net in batches, decides the inliers, estimates the geometry with pycolmap and
+writes one ``TwoViewGeometry`` per accepted pair (a rejected pair gets none). Raw matches are
+never touched. Writes go in one transaction per batch and a sidecar journal records finished
+pairs, so an interrupted run leaves a consistent database and a re-run resumes.
+
+Inlier modes:
+- ``threshold``: the paper's rule, logit > ``logit_threshold``; pycolmap then estimates E / F / H
+  and the configuration on those inliers only.
+- ``hybrid``: two hypotheses guided by SC-Net, pycolmap's robust estimator on the matches
+  it keeps (logit > ``prune_threshold``, a looser cut) and PROSAC over all matches in its
+  order; the one that explains more raw matches is completed with every raw match it
+  explains, so the final inliers agree with one geometric model.
+
+In both modes a geometry is kept only if chance could not have produced it: random matches would
+reach its inlier count with probability below ``max_chance_probability`` (see
+:func:`scnet_sfm.geometry.chance_log10_probability`). COLMAP's own floor is a fixed 15 inliers,
+which hundreds of mutual-nearest-neighbour matches between unrelated images pass.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .. import colmap
+from ..colmap import ColmapDatabase
+from ..device import resolve_device
+from ..errors import DatabaseError
+from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches
+from .decide import decide
+from .options import MODES, VerifyOptions
+from .predict import load_model, predict_logits
+
+PairCallback = Callable[[PairInput, np.ndarray, "pycolmap.TwoViewGeometry | None"], None]
+
+__all__ = ["MODES", "PairCallback", "VerifyOptions", "VerifyReport", "verify_database"]
+
+
+@dataclass
+class VerifyReport:
+    """What a run did; ``to_dict`` gives the ``--json`` summary."""
+
+    database: str
+    pairs_total: int = 0
+    pairs_skipped: int = 0
+    pairs_verified: int = 0
+    pairs_rejected: int = 0
+    inliers: int = 0
+    matches: int = 0
+    seconds: float = 0.0
+    dry_run: bool = False
+    backup: str | None = None
+    mode: str = "hybrid"
+    device: str = "cpu"
+
+    @property
+    def pairs_per_second(self) -> float:
+        processed = self.pairs_verified + self.pairs_rejected
+        return processed / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "pairs_per_second": round(self.pairs_per_second, 3)}
+
+    def summary(self) -> str:
+        return (
+            f"{self.pairs_verified} pairs verified, {self.pairs_rejected} rejected, "
+            f"{self.pairs_skipped} skipped (already verified) of {self.pairs_total}; "
+            f"{self.inliers} inliers of {self.matches} matches; "
+            f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
+            + (" (dry run: nothing written)" if self.dry_run else "")
+        )
+
+
+def prepare_target(path: Path, options: VerifyOptions, scratch: Path) -> tuple[Path, str | None]:
+    """The database to work on and the backup made, if any.
+
+    pycolmap writes the file header whenever it opens a database, so a dry run works on a
+    scratch copy (with the journal, to report what a real run would skip).
+    """
+    if options.dry_run:
+        target = scratch / path.name
+        colmap.copy_database(path, target)
+        journal = colmap.journal_path(path)
+        if journal.exists():
+            shutil.copyfile(journal, colmap.journal_path(target))
+        return target, None
+    if options.output is not None:
+        if options.output.exists():
+            raise DatabaseError(f"--output {options.output} exists; choose a new path")
+        colmap.copy_database(path, options.output)
+        return options.output, None
+    if not options.backup:
+        return path, None
+    return path, str(colmap.backup_database(path))
+
+
+def verify_database(
+    path: str | Path,
+    options: VerifyOptions | None = None,
+    on_pair: PairCallback | None = None,
+) -> VerifyReport:
+    """Verify every matched pair of a COLMAP database with SC-Net. See the module docstring.
+
+    ``on_pair(item, logits, geometry)`` is called for each scored pair (e.g. to log it to
+    rerun). Input a user must fix raises DatabaseError / WeightsError before anything is
+    written, and leaves the database byte-identical.
+    """
+    options = options or VerifyOptions()
+    path = Path(path)
+    start = time.perf_counter()
+    colmap.check_database(path)
+    colmap.check_keypoints(path)
+    device = resolve_device(options.device)
+    model = load_model(options.weights, device)
+    with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
+        target, backup = prepare_target(path, options, Path(scratch))
+        report = VerifyReport(
+            database=str(path if options.dry_run else target),
+            dry_run=options.dry_run,
+            backup=backup,
+            mode=options.mode,
+            device=str(device),
+        )
+        if options.overwrite and not options.dry_run:
+            colmap.reset_journal(target)
+        with ColmapDatabase(target) as db:
+            run_batches(db, model, options, device, report, on_pair)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def run_batches(db, model, options, device, report, on_pair) -> None:
+    """Verify the pairs not yet done, one transaction (and journal line) per batch."""
+    reader = PairReader(db)
+    pair_ids = db.pair_ids()
+    done = set() if options.overwrite else db.completed_pair_ids()
+    todo = [pair_id for pair_id in pair_ids if pair_id not in done]
+    report.pairs_total = len(pair_ids)
+    report.pairs_skipped = len(pair_ids) - len(todo)
+    threads = options.num_threads or os.cpu_count() or 1
+    with progress_bar(len(todo), options.progress) as progress, ThreadPoolExecutor(threads) as pool:
+        for chunk_ids in batches(todo, options.batch_size):
+            chunk = list(db.iter_pairs(chunk_ids))
+            results = verify_chunk(model, reader, chunk, options, device, on_pair, pool)
+            if not options.dry_run:
+                items = [(p.image_id1, p.image_id2, g) for p, g in results]
+                colmap.append_journal(db.path, db.write_geometries(items))
+            for pair, geometry in results:
+                report.matches += len(pair.matches)
+                if geometry is None:
+                    report.pairs_rejected += 1
+                else:
+                    report.pairs_verified += 1
+                    report.inliers += len(geometry.inlier_matches)
+            progress.update(len(chunk_ids))
+
+
+def verify_chunk(model, reader, chunk, options, device, on_pair, executor: ThreadPoolExecutor):
+    """Score one batch of pairs and decide each; returns [(ImagePair, geometry or None)].
+
+    Pairs are decided in parallel threads (pycolmap's estimator releases the GIL, and each
+    estimation is seeded, so results do not depend on the thread count); ``on_pair`` runs in
+    this thread, in pair order.
+    """
+    scorable = [p for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
+    inputs = [reader.read(p) for p in scorable]
+    logits = predict_logits(model, inputs, device) if inputs else []
+    geometries = list(
+        executor.map(
+            lambda item, pair_logits: decide(reader, item, pair_logits, options),
+            inputs,
+            logits,
+        )
+    )
+    decided = {}
+    for item, pair_logits, geometry in zip(inputs, logits, geometries, strict=True):
+        decided[item.pair.pair_id] = geometry
+        if on_pair is not None:
+            on_pair(item, pair_logits, geometry)
+    return [(p, decided.get(p.pair_id)) for p in chunk]
+
+
+def progress_bar(total: int, enabled: bool):
+    """A tqdm bar on stderr (a context manager)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="pair", desc="verify", disable=not enabled, leave=False)
