@@ -47,15 +47,9 @@ from scnet_sfm import baselines, colmap
 from scnet_sfm.data.dataset import PairDataset, PairRecord, synthetic_records, write_pairs
 from scnet_sfm.data.from_colmap import ExportOptions, export_colmap_pairs
 from scnet_sfm.errors import ConfigError, DataError, MappingError, WeightsError
-from scnet_sfm.mapping import (
-    ExtractionOptions,
-    MatchingOptions,
-    ReconstructOptions,
-    extract_features,
-    list_images,
-    match_features,
-    reconstruct,
-)
+from scnet_sfm.extract import ExtractionOptions, extract_features, list_images
+from scnet_sfm.match import MatchingOptions, match_features
+from scnet_sfm.reconstruct import ReconstructOptions, reconstruct
 from scnet_sfm.train import (
     TrainConfig,
     format_scores,

@@ -267,8 +267,8 @@ def reconstruct(
     quiet,
 ) -> None:
     """Map a verified COLMAP DATABASE of IMAGES into sparse models OUTPUT/0, OUTPUT/1, ..."""
-    from .mapping import ReconstructOptions
-    from .mapping import reconstruct as run_reconstruct
+    from .reconstruct import ReconstructOptions
+    from .reconstruct import reconstruct as run_reconstruct
     from .viz import recording
 
     options = ReconstructOptions(
@@ -360,7 +360,7 @@ def run_command(images: Path, workspace: Path, config, rerun, spawn, rerun_pairs
 
     Every stage resumes: a re-run skips the work already done.
     """
-    from .mapping import load_run_options, run
+    from .pipeline import load_run_options, run
     from .viz import recording
 
     as_json, quiet, overwrite = flags.pop("as_json"), flags.pop("quiet"), flags.pop("overwrite")

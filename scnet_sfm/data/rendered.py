@@ -61,7 +61,8 @@ from ..epipolar import (
     symmetric_epipolar_distance,
 )
 from ..errors import ConfigError
-from ..mapping import ExtractionOptions, MatchingOptions
+from ..extract import ExtractionOptions
+from ..match import MatchingOptions
 from ..two_view import normalize_keypoints
 
 # Distance of a match the exact correspondence proves wrong: far above the 1e-4 threshold and

@@ -12,21 +12,15 @@ import pycolmap
 import pytest
 from click.testing import CliRunner
 
-from scnet_sfm import mapping
+from scnet_sfm import match, pipeline
+from scnet_sfm import reconstruct as reconstruct_stage
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import open_read_only
 from scnet_sfm.errors import ConfigError, DatabaseError, MappingError
-from scnet_sfm.mapping import (
-    ExtractionOptions,
-    MatchingOptions,
-    ReconstructOptions,
-    RunOptions,
-    extract_features,
-    load_run_options,
-    match_features,
-    reconstruct,
-    run,
-)
+from scnet_sfm.extract import ExtractionOptions, extract_features
+from scnet_sfm.match import MatchingOptions, match_features
+from scnet_sfm.pipeline import RunOptions, load_run_options, run
+from scnet_sfm.reconstruct import ReconstructOptions, reconstruct
 from scnet_sfm.verify.decide import VerifyOptions
 
 NUM_IMAGES = 6
@@ -131,7 +125,9 @@ def test_run_registers_every_image(finished_run):
     assert model.registered_images == NUM_IMAGES
     assert model.points > 100
     assert model.mean_reprojection_error < 2.0
-    assert mapping.model_dirs(workspace / mapping.SPARSE_DIR) == [workspace / "sparse" / "0"]
+    assert reconstruct_stage.model_dirs(workspace / pipeline.SPARSE_DIR) == [
+        workspace / "sparse" / "0"
+    ]
     assert pycolmap.Reconstruction(workspace / "sparse" / "0").num_reg_images() == NUM_IMAGES
     assert "6 of 6 images registered" in report.summary()
 
@@ -167,8 +163,8 @@ def test_second_run_does_no_extraction_or_matching(
 
     for name in ("extract_features", "match_exhaustive", "match_sequential"):
         monkeypatch.setattr(pycolmap, name, forbidden)
-    monkeypatch.setattr(mapping, "_MATCH_FUNCTIONS", dict.fromkeys(mapping.MATCHERS, forbidden))
-    monkeypatch.setattr(mapping, "_map", forbidden)
+    monkeypatch.setattr(match, "_MATCH_FUNCTIONS", dict.fromkeys(match.MATCHERS, forbidden))
+    monkeypatch.setattr(reconstruct_stage, "_map", forbidden)
     report = run(image_dir, workspace, fast_options(tiny_weights))
     assert report.extraction.extracted == 0
     assert report.extraction.skipped == NUM_IMAGES
@@ -198,7 +194,7 @@ def test_run_cli_resumes_and_prints_json(finished_run, image_dir, tiny_weights):
 
 def test_reconstruct_cli_global_mapper(finished_run, image_dir, tmp_path):
     workspace, _, _ = finished_run
-    database = workspace / mapping.DATABASE_NAME
+    database = workspace / pipeline.DATABASE_NAME
     args = ["reconstruct", database, image_dir, tmp_path / "global", "--mapper", "global"]
     result = CliRunner().invoke(main, [str(a) for a in [*args, "--num-threads", 2, "--quiet"]])
     assert result.exit_code == 0, result.output
@@ -211,7 +207,7 @@ def test_reconstruct_keeps_existing_models_unless_overwrite(finished_run, image_
     output = tmp_path / "sparse"
     shutil.copytree(workspace / "sparse", output)
     (output / "notes.txt").write_text("kept")
-    database = workspace / mapping.DATABASE_NAME
+    database = workspace / pipeline.DATABASE_NAME
     options = ReconstructOptions(num_threads=2, progress=False)
     assert reconstruct(database, image_dir, output, options).skipped
     report = reconstruct(
