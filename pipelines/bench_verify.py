@@ -26,8 +26,7 @@ import torch
 from scnet_sfm.colmap import fresh_copy
 from scnet_sfm.model import SCNet, SCNetConfig
 from scnet_sfm.model.weights import default_weights_path, load_weights, save_weights
-from scnet_sfm.verify import verify_database
-from scnet_sfm.verify.decide import VerifyOptions
+from scnet_sfm.verify import VerifyOptions, verify_database
 
 
 def images_for_pairs(pairs: int) -> int:

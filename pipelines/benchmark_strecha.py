@@ -46,8 +46,7 @@ from scnet_sfm.device import DEVICES, resolve_device
 from scnet_sfm.errors import WeightsError
 from scnet_sfm.model.weights import default_weights_path
 from scnet_sfm.two_view import GeometryOptions, explained_by_chance, normalize_keypoints
-from scnet_sfm.verify import verify_database
-from scnet_sfm.verify.decide import VerifyOptions
+from scnet_sfm.verify import VerifyOptions, verify_database
 
 VARIANTS = {"ratio": 0.8, "mnn": 1.0}  # SIFT max_ratio; 1.0 turns the ratio test off
 README_START = "<!-- benchmark_strecha:start -->"

@@ -29,8 +29,7 @@ from scnet_sfm import evaluate as ev
 from scnet_sfm.device import DEVICES
 from scnet_sfm.errors import DatabaseError, WeightsError
 from scnet_sfm.two_view import GeometryOptions
-from scnet_sfm.verify import verify_database
-from scnet_sfm.verify.decide import VerifyOptions
+from scnet_sfm.verify import VerifyOptions, verify_database
 
 VARIANTS = {"mnn": "raw.db", "ratio": "colmap.db"}
 

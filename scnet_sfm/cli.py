@@ -1,4 +1,10 @@
-"""Command line: a thin click layer over the public functions of scnet_sfm."""
+"""Command line: a thin click layer over the public functions of scnet_sfm.
+
+Importing this module loads neither torch nor pycolmap: each command imports what it runs, so
+``scnet-sfm --help`` is quick. Every command that has options takes ``--config NAME|PATH`` (a
+shipped preset by name, or a YAML file) and ``--set key=value`` (repeatable, dotted keys);
+flags override both. Defaults live only in the option dataclasses.
+"""
 
 from __future__ import annotations
 
@@ -10,10 +16,10 @@ from pathlib import Path
 import click
 
 from . import __version__
+from .device import DEVICES
 from .errors import ScnetError
 
-# scnet_sfm.device.DEVICES, spelled out so that --help does not import torch.
-_DEVICE_CHOICE = click.Choice(["auto", "cpu", "cuda"])
+_DEVICE_CHOICE = click.Choice(DEVICES)
 
 
 def user_errors(command):
@@ -27,6 +33,32 @@ def user_errors(command):
             raise click.ClickException(str(error)) from None
 
     return wrapper
+
+
+def preset_options(kind: str):
+    """``--config`` and ``--set`` for a command whose options come from ``configs/<kind>/``."""
+
+    def decorate(command):
+        command = click.option(
+            "--set",
+            "overrides",
+            multiple=True,
+            metavar="KEY=VALUE",
+            help="override one option (dotted key, YAML value); repeatable",
+        )(command)
+        return click.option(
+            "--config",
+            "config",
+            metavar="NAME|PATH",
+            help=f"a preset of configs/{kind}/ by name, or a YAML file; flags override it",
+        )(command)
+
+    return decorate
+
+
+def given(**values):
+    """The keyword arguments whose flag was given (unset flags are None: dataclass defaults)."""
+    return {key: value for key, value in values.items() if value is not None}
 
 
 @click.group()
@@ -52,43 +84,31 @@ def model_info(preset: str, weights: str | None) -> None:
 
 @main.command()
 @click.argument("database", type=click.Path(path_type=Path))
+@preset_options("verify")
 @click.option(
     "--weights", type=click.Path(path_type=Path), help="SC-Net weights (default: shipped)"
-)
-@click.option("--device", type=_DEVICE_CHOICE, default="auto", show_default=True)
-@click.option(
-    "--batch-size", default=16, show_default=True, help="pairs per forward pass and transaction"
 )
 @click.option(
     "--mode",
     type=click.Choice(["hybrid", "threshold"]),
-    default="hybrid",
-    show_default=True,
     help="hybrid: SC-Net prunes, pycolmap's RANSAC decides; threshold: logit > cut",
 )
+@click.option("--logit-threshold", type=float, help="inlier cut (threshold mode)")
+@click.option("--prune-threshold", type=float, help="keep cut (hybrid mode)")
+@click.option("--min-inliers", type=int, help="fewer inliers: no geometry")
+@click.option("--max-error", type=float, help="RANSAC error threshold in pixels")
 @click.option(
-    "--logit-threshold", default=0.0, show_default=True, help="inlier cut (threshold mode)"
+    "--max-chance", type=float, help="reject a geometry random matches reach this likely (1: off)"
 )
-@click.option("--prune-threshold", default=-2.0, show_default=True, help="keep cut (hybrid mode)")
-@click.option("--min-inliers", default=15, show_default=True, help="fewer inliers: no geometry")
-@click.option(
-    "--max-error", default=4.0, show_default=True, help="RANSAC error threshold in pixels"
-)
-@click.option(
-    "--max-chance",
-    default=1e-10,
-    show_default=True,
-    help="reject a geometry random matches reach with this probability (1: off)",
-)
+@click.option("--device", type=_DEVICE_CHOICE, help="SC-Net's device (auto: CUDA if available)")
+@click.option("--batch-size", type=int, help="pairs per forward pass and transaction")
+@click.option("--num-threads", type=int, help="estimation threads (0: all cores)")
 @click.option("--overwrite", is_flag=True, help="re-verify pairs this tool already verified")
 @click.option("--dry-run", is_flag=True, help="report what would be written, write nothing")
 @click.option("--no-backup", is_flag=True, help="do not copy the database before changing it")
 @click.option("--output", type=click.Path(path_type=Path), help="write into a new copy instead")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 @click.option("--quiet", is_flag=True, help="no progress bar")
-@click.option(
-    "--num-threads", default=0, show_default=True, help="estimation threads (0: all cores)"
-)
 @click.option(
     "--images",
     type=click.Path(path_type=Path),
@@ -100,57 +120,43 @@ def model_info(preset: str, weights: str | None) -> None:
     "--rerun-pairs", default=100, show_default=True, help="most pairs logged (a fixed sample)"
 )
 @user_errors
-def verify(
-    database: Path,
-    weights,
-    device,
-    batch_size,
-    mode,
-    logit_threshold,
-    prune_threshold,
-    min_inliers,
-    max_error,
-    max_chance,
-    overwrite,
-    dry_run,
-    no_backup,
-    output,
-    as_json,
-    quiet,
-    num_threads,
-    images,
-    rerun,
-    spawn,
-    rerun_pairs,
-) -> None:
+def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs, **flags) -> None:
     """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries."""
-    from .two_view import GeometryOptions
-    from .verify import verify_database
-    from .verify.decide import VerifyOptions
+    from .config import load_options
+    from .verify import VerifyOptions, VerifyRun, verify_database
     from .viz import pair_logger, recording
 
-    options = VerifyOptions(
-        weights=weights,
-        device=device,
-        batch_size=batch_size,
-        mode=mode,
-        logit_threshold=logit_threshold,
-        prune_threshold=prune_threshold,
-        geometry=GeometryOptions(min_num_inliers=min_inliers, max_error_px=max_error),
-        max_chance_probability=max_chance,
-        overwrite=overwrite,
-        dry_run=dry_run,
-        backup=not no_backup,
-        output=output,
-        progress=not quiet and not as_json,
-        num_threads=num_threads,
+    as_json = flags.pop("as_json")
+    run = VerifyRun(
+        **given(device=flags.pop("device"), batch_size=flags.pop("batch_size")),
+        **given(num_threads=flags.pop("num_threads"), output=flags.pop("output")),
+        overwrite=flags.pop("overwrite"),
+        dry_run=flags.pop("dry_run"),
+        backup=not flags.pop("no_backup"),
+        progress=not flags.pop("quiet") and not as_json,
+    )
+    keys = {name: _VERIFY_FLAG_KEYS[name] for name in flags}
+    options = load_options(
+        VerifyOptions, "verify", config, overrides, {keys[n]: v for n, v in flags.items()}
     )
     with (
         recording(rerun, spawn=spawn, name="scnet-sfm verify") as opened,
         pair_logger(opened, database, images, max_pairs=rerun_pairs) as on_pair,
     ):
-        report = verify_database(database, options, on_pair=on_pair)
+        report = verify_database(database, options, run, on_pair=on_pair)
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
+# Flag -> VerifyOptions key; the same keys serve `run` under its verify section.
+_VERIFY_FLAG_KEYS = {
+    "weights": "weights",
+    "mode": "mode",
+    "logit_threshold": "logit_threshold",
+    "prune_threshold": "prune_threshold",
+    "min_inliers": "geometry.min_num_inliers",
+    "max_error": "geometry.max_error_px",
+    "max_chance": "max_chance_probability",
+}
 
 
 @main.command()
@@ -175,12 +181,9 @@ def verify(
     help="also sweep SC-Net's logit threshold on the raw matches (F-score curve)",
 )
 @click.option("--device", type=_DEVICE_CHOICE, default="auto", show_default=True)
-@click.option(
-    "--label-threshold", default=4.0, show_default=True, help="GT-inlier Sampson distance, px"
-)
-@click.option(
-    "--min-overlap", default=15, show_default=True, help="shared points / GT inliers to overlap"
-)
+@preset_options("evaluate")
+@click.option("--label-threshold", type=float, help="GT-inlier Sampson distance, px")
+@click.option("--min-overlap", type=int, help="shared points / GT inliers to overlap")
 @click.option(
     "--predictions", type=click.Path(path_type=Path), help="per-pair cache (default: beside DB)"
 )
@@ -194,15 +197,20 @@ def evaluate(
     plots,
     weights,
     device,
+    config,
+    overrides,
     label_threshold,
     min_overlap,
     predictions,
     as_json,
 ) -> None:
     """Score the two-view geometries of a VERIFIED database (and a model) against ground truth."""
+    from .config import load_options
     from .evaluate import EvaluateOptions
     from .evaluate import evaluate as run_evaluation
 
+    flags = {"label_threshold_px": label_threshold, "min_overlap": min_overlap}
+    options = load_options(EvaluateOptions, "evaluate", config, overrides, flags)
     evaluation = run_evaluation(
         verified,
         gt_path,
@@ -211,7 +219,7 @@ def evaluate(
         plots_dir=plots,
         weights=weights,
         device=device,
-        options=EvaluateOptions(label_threshold_px=label_threshold, min_overlap=min_overlap),
+        options=options,
         predictions_path=predictions,
     )
     click.echo(json.dumps(evaluation.to_dict(), indent=2) if as_json else evaluation.summary())
@@ -224,27 +232,20 @@ _MAPPER_CHOICE = click.Choice(["incremental", "global"])
 @click.argument("database", type=click.Path(path_type=Path))
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("output", type=click.Path(path_type=Path))
+@preset_options("reconstruct")
 @click.option(
-    "--mapper",
-    type=_MAPPER_CHOICE,
-    default="incremental",
-    show_default=True,
-    help="pycolmap's incremental mapper, or its global mapper (GLOMAP)",
+    "--mapper", type=_MAPPER_CHOICE, help="pycolmap's incremental or global (GLOMAP) mapper"
 )
 @click.option(
-    "--multiple-models/--single-model",
-    default=True,
-    show_default=True,
-    help="map left-over images into further models",
+    "--multiple-models/--single-model", default=None, help="map left-over images into more models"
 )
 @click.option(
     "--refine-intrinsics/--fix-intrinsics",
-    default=True,
-    show_default=True,
+    default=None,
     help="refine focal length and distortion (fix them for known intrinsics)",
 )
-@click.option("--num-threads", default=-1, show_default=True, help="CPU threads (-1: all)")
-@click.option("--seed", default=0, show_default=True, help="random seed (-1: from the clock)")
+@click.option("--num-threads", type=int, help="CPU threads (-1: all)")
+@click.option("--seed", type=int, help="random seed (-1: from the clock)")
 @click.option("--overwrite", is_flag=True, help="map again, replacing OUTPUT's numbered models")
 @click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
 @click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
@@ -255,44 +256,36 @@ def reconstruct(
     database: Path,
     images: Path,
     output: Path,
-    mapper,
-    multiple_models,
-    refine_intrinsics,
-    num_threads,
-    seed,
+    config,
+    overrides,
     overwrite,
     rerun,
     spawn,
     as_json,
     quiet,
+    **flags,
 ) -> None:
     """Map a verified COLMAP DATABASE of IMAGES into sparse models OUTPUT/0, OUTPUT/1, ..."""
+    from .config import load_options
     from .reconstruct import ReconstructOptions
     from .reconstruct import reconstruct as run_reconstruct
     from .viz import recording
 
-    options = ReconstructOptions(
-        mapper=mapper,
-        multiple_models=multiple_models,
-        refine_intrinsics=refine_intrinsics,
-        num_threads=num_threads,
-        random_seed=seed,
-        overwrite=overwrite,
-        progress=not quiet and not as_json,
-    )
+    keys = {name: _RUN_FLAG_KEYS[name].removeprefix("reconstruct.") for name in flags}
+    values = {keys[name]: value for name, value in flags.items()}
+    options = load_options(ReconstructOptions, "reconstruct", config, overrides, values)
+    progress = not quiet and not as_json
     with recording(rerun, spawn=spawn, name="scnet-sfm reconstruct") as opened:
-        report = run_reconstruct(database, images, output, options, opened)
+        report = run_reconstruct(
+            database, images, output, options, opened, overwrite=overwrite, progress=progress
+        )
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 
 @main.command("run")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
-@click.option(
-    "--config",
-    type=click.Path(path_type=Path),
-    help="a preset (configs/run/*.yaml); flags override it",
-)
+@preset_options("run")
 @click.option("--camera-model", help="COLMAP camera model  [default: SIMPLE_RADIAL]")
 @click.option("--single-camera/--no-single-camera", default=None, help="one camera for all images")
 @click.option("--camera-params", help='known intrinsics, e.g. "1500,960,540,0" (f,cx,cy,k)')
@@ -355,28 +348,39 @@ def reconstruct(
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 @click.option("--quiet", is_flag=True, help="no progress")
 @user_errors
-def run_command(images: Path, workspace: Path, config, rerun, spawn, rerun_pairs, **flags) -> None:
+def run_command(
+    images: Path, workspace: Path, config, overrides, rerun, spawn, rerun_pairs, **flags
+) -> None:
     """Extract, match, verify with SC-Net and map the IMAGES folder inside WORKSPACE.
 
     Every stage resumes: a re-run skips the work already done.
     """
-    from .pipeline import load_run_options, run
+    from .config import load_options
+    from .pipeline import RunOptions, run
+    from .verify import VerifyRun
     from .viz import recording
 
     as_json, quiet, overwrite = flags.pop("as_json"), flags.pop("quiet"), flags.pop("overwrite")
     device, num_threads = flags.pop("device"), flags.pop("num_threads")
-    overrides = {_RUN_FLAG_KEYS[name]: value for name, value in flags.items()}
-    for section in ("extraction", "matching", "verify"):
-        overrides[f"{section}.device"] = device
+    batch_size = flags.pop("batch_size")
+    values = {_RUN_FLAG_KEYS[name]: value for name, value in flags.items()}
+    for section in ("extraction", "matching"):
+        values[f"{section}.device"] = device
     for section in ("extraction", "matching", "reconstruct"):
-        overrides[f"{section}.num_threads"] = num_threads
-    if overwrite:
-        overrides.update({"verify.overwrite": True, "reconstruct.overwrite": True})
-    if quiet or as_json:
-        overrides["progress"] = False
-    options = load_run_options(config, overrides)
+        values[f"{section}.num_threads"] = num_threads
+    options = load_options(RunOptions, "run", config, overrides, values)
+    verify_run = VerifyRun(**given(device=device, batch_size=batch_size))
     with recording(rerun, spawn=spawn, name="scnet-sfm run") as opened:
-        report = run(images, workspace, options, opened, rerun_pairs=rerun_pairs)
+        report = run(
+            images,
+            workspace,
+            options,
+            opened,
+            verify_run=verify_run,
+            rerun_pairs=rerun_pairs,
+            overwrite=overwrite,
+            progress=not quiet and not as_json,
+        )
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 
@@ -393,18 +397,12 @@ _RUN_FLAG_KEYS = {
     "max_num_matches": "matching.max_num_matches",
     "overlap": "matching.overlap",
     "quadratic_overlap": "matching.quadratic_overlap",
-    "weights": "verify.weights",
-    "batch_size": "verify.batch_size",
-    "mode": "verify.mode",
-    "logit_threshold": "verify.logit_threshold",
-    "prune_threshold": "verify.prune_threshold",
-    "min_inliers": "verify.geometry.min_num_inliers",
-    "max_error": "verify.geometry.max_error_px",
-    "max_chance": "verify.max_chance_probability",
+    **{name: f"verify.{key}" for name, key in _VERIFY_FLAG_KEYS.items()},
     "mapper": "reconstruct.mapper",
     "multiple_models": "reconstruct.multiple_models",
     "refine_intrinsics": "reconstruct.refine_intrinsics",
     "seed": "reconstruct.random_seed",
+    "num_threads": "reconstruct.num_threads",
 }
 
 
@@ -452,12 +450,7 @@ def dataset_from_oanet(src, output, overwrite) -> None:
 @click.option("--scenes", default=1000, show_default=True, help="scenes to render")
 @click.option("--first-scene", default=0, show_default=True, help="index of the first scene")
 @click.option("--seed", default=0, show_default=True, help="scene i depends on (seed, i)")
-@click.option(
-    "--config",
-    "config_path",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="RenderOptions YAML (configs/data/rendered.yaml)  [default: the built-in defaults]",
-)
+@preset_options("data")
 @click.option(
     "--textures",
     multiple=True,
@@ -466,15 +459,16 @@ def dataset_from_oanet(src, output, overwrite) -> None:
 )
 @click.option("--workers", default=0, show_default=True, help="render processes (0: this one)")
 @click.option("--chunk-scenes", default=100, show_default=True, help="scenes per resumable chunk")
-@click.option("--set", "overrides", multiple=True, help="override a config key: key=value")
 @user_errors
 def dataset_render(
-    output, scenes, first_scene, seed, config_path, textures, workers, chunk_scenes, overrides
+    output, scenes, first_scene, seed, config, overrides, textures, workers, chunk_scenes
 ) -> None:
     """Render textured scenes, match them with pycolmap SIFT and label the matches."""
+    from .config import preset_path
     from .data.rendered import RenderOptions, write_rendered
 
-    options = RenderOptions.from_config(config_path, textures, list(overrides))
+    path = preset_path("data", config) if config is not None else None
+    options = RenderOptions.from_config(path, textures, list(overrides))
     scene_range = range(first_scene, first_scene + scenes)
     path, count = write_rendered(
         output, scene_range, options, seed, workers, chunk_scenes, progress=True
@@ -483,20 +477,27 @@ def dataset_render(
 
 
 @main.command()
-@click.argument("config_path", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("config_name", metavar="CONFIG")
 @click.argument("output_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.argument("overrides", nargs=-1)
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="override one option (dotted key, YAML value); repeatable",
+)
 @click.option("--resume", is_flag=True, help="continue from the latest checkpoint in OUTPUT_DIR")
 @user_errors
-def train(config_path: Path, output_dir: Path, overrides: tuple[str, ...], resume: bool) -> None:
-    """Train SC-Net with CONFIG_PATH (configs/train/*.yaml), overridden by key=value pairs.
+def train(config_name: str, output_dir: Path, overrides: tuple[str, ...], resume: bool) -> None:
+    """Train SC-Net with CONFIG (a configs/train/ preset by name, or a YAML file).
 
     Several processes or GPUs: torchrun --nproc_per_node N -m scnet_sfm.cli train ...
     """
+    from .config import preset_path
     from .train import TrainConfig
     from .train import train as run_training
 
-    config = TrainConfig.from_yaml(config_path, list(overrides))
+    config = TrainConfig.from_yaml(preset_path("train", config_name), list(overrides))
     path = run_training(config, output_dir, resume=resume)
     if int(os.environ.get("RANK", "0")) == 0:  # only rank 0 of a torchrun job reports
         click.echo(f"weights: {path}")

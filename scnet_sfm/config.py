@@ -1,10 +1,19 @@
-"""Frozen-dataclass options built from YAML or ``key=value`` overrides, unknown keys rejected."""
+"""Frozen-dataclass options from presets, ``--set key=value`` overrides and command-line flags.
+
+A preset is a YAML file named by kind and name (``load_options(RunOptions, "run", "loose")``
+reads ``configs/run/loose.yaml``, which ships inside the package) or given as a path. Every
+override, whether ``--set matching.mutual_nn=true`` or a flag, is a dotted key; unknown keys are
+rejected. Defaults live only in the dataclasses: a key no preset or override sets keeps its
+dataclass default.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import types
 import typing
+from collections.abc import Iterable, Mapping
+from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -67,18 +76,67 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def apply_overrides(values: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+def presets(kind: str) -> list[str]:
+    """Names of the presets of one kind (``run``, ``verify``, ``model``, ``train``, ``data``)."""
+    folder = resources.files("scnet_sfm") / "configs" / kind
+    if not folder.is_dir():
+        return []
+    return sorted(
+        item.name.removesuffix(".yaml") for item in folder.iterdir() if item.name.endswith(".yaml")
+    )
+
+
+def preset_path(kind: str, name_or_path: str | Path) -> Path:
+    """The YAML file of a preset: a shipped preset by name, or a path to any YAML file."""
+    path = Path(name_or_path).expanduser()
+    if path.suffix in (".yaml", ".yml") or path.is_file():
+        return path
+    shipped = Path(str(resources.files("scnet_sfm") / "configs" / kind / f"{name_or_path}.yaml"))
+    if not shipped.is_file():
+        known = ", ".join(presets(kind)) or "none"
+        raise ConfigError(
+            f"no {kind} preset named {name_or_path!r}; known: {known} (or a .yaml path)"
+        )
+    return shipped
+
+
+def load_options(
+    cls: type[T],
+    kind: str,
+    config: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    flags: Mapping[str, Any] | None = None,
+) -> T:
+    """``cls`` from a preset (or its defaults), then ``--set`` overrides, then flags.
+
+    ``flags`` maps dotted keys to values; None values are left out, so that unset command-line
+    flags keep the preset's values.
+    """
+    values = load_yaml(preset_path(kind, config)) if config is not None else {}
+    values = apply_overrides(values, overrides)
+    for key, value in (flags or {}).items():
+        if value is not None:
+            set_dotted(values, key, value)
+    return from_mapping(cls, values)
+
+
+def apply_overrides(values: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
     """Apply ``a.b=value`` overrides (value parsed as YAML) to a nested mapping copy."""
     result = yaml.safe_load(yaml.safe_dump(values)) or {}
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep or not key:
             raise ConfigError(f"override {item!r} must look like key=value")
-        *parents, leaf = key.split(".")
-        node = result
-        for parent in parents:
-            node = node.setdefault(parent, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {item!r}: {parent} is not a mapping")
-        node[leaf] = yaml.safe_load(raw)
+        set_dotted(result, key, yaml.safe_load(raw))
     return result
+
+
+def set_dotted(values: dict[str, Any], key: str, value: Any) -> None:
+    """``values[a][b] = value`` for the key ``a.b``, making missing sections."""
+    *parents, leaf = key.split(".")
+    node = values
+    for parent in parents:
+        node = node.setdefault(parent, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{key}: {parent} is not a mapping")
+    node[leaf] = value

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
 
 from .errors import ConfigError
+
+if TYPE_CHECKING:
+    import torch
 
 # The device names options accept, for SC-Net (torch) and for pycolmap's SIFT alike.
 DEVICES = ("auto", "cpu", "cuda")
@@ -20,6 +23,8 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     """``auto``: CUDA when available, else CPU; ``cuda``: ``cuda:<local_rank>`` (a torchrun
     process's own GPU); also ``cpu`` or ``cuda:<index>``. Asking for CUDA without it is a
     ConfigError."""
+    import torch  # here, not at the top: option checks and --help must not load torch
+
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":

@@ -18,18 +18,16 @@ that.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
-from .config import from_mapping, load_yaml
 from .errors import ConfigError, WeightsError
 from .extract import ExtractionOptions, ExtractionReport, extract_features, list_images
 from .match import MatchingOptions, MatchingReport, match_features
 from .model.weights import default_weights_path
 from .reconstruct import ReconstructOptions, ReconstructReport, reconstruct
-from .verify import VerifyOptions, VerifyReport, verify_database
+from .verify import VerifyOptions, VerifyReport, VerifyRun, verify_database
 
 if TYPE_CHECKING:
     from .viz import Recording
@@ -45,48 +43,14 @@ class RunOptions:
     Attributes:
         extraction: SIFT extraction and cameras.
         matching: SIFT matching.
-        verify: SC-Net verification; ``weights`` None uses the shipped weights. ``backup``,
-            ``output`` and ``dry_run`` do not apply: run verifies its own workspace database
-            in place (raw matches are never touched, so nothing needs a backup).
+        verify: SC-Net verification; ``weights`` None uses the shipped weights.
         reconstruct: mapping.
-        progress: progress of every stage on stderr (overrides ``verify.progress`` and
-            ``reconstruct.progress``).
     """
 
     extraction: ExtractionOptions = field(default_factory=ExtractionOptions)
     matching: MatchingOptions = field(default_factory=MatchingOptions)
     verify: VerifyOptions = field(default_factory=VerifyOptions)
     reconstruct: ReconstructOptions = field(default_factory=ReconstructOptions)
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        if self.verify.output is not None or self.verify.dry_run:
-            raise ConfigError("verify.output and verify.dry_run do not apply inside run")
-
-
-def load_run_options(
-    config: str | Path | None = None, overrides: Mapping[str, Any] | None = None
-) -> RunOptions:
-    """RunOptions from a YAML preset (or the defaults) with ``section.key`` overrides on top.
-
-    Overrides whose value is None are left out, so that unset command line flags keep the
-    preset's values.
-    """
-    values = load_yaml(config) if config is not None else {}
-    for key, value in (overrides or {}).items():
-        if value is not None:
-            _set_dotted(values, key, value)
-    return from_mapping(RunOptions, values)
-
-
-def _set_dotted(values: dict[str, Any], key: str, value: Any) -> None:
-    *parents, leaf = key.split(".")
-    node = values
-    for parent in parents:
-        node = node.setdefault(parent, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"{key}: {parent} must be a mapping in the config")
-    node[leaf] = value
 
 
 @dataclass(frozen=True)
@@ -121,13 +85,19 @@ def run(
     workspace: str | Path,
     options: RunOptions | None = None,
     recording: Recording | None = None,
+    *,
+    verify_run: VerifyRun | None = None,
     rerun_pairs: int = 100,
+    overwrite: bool = False,
+    progress: bool = True,
 ) -> RunReport:
     """Extract, match, verify with SC-Net and map the images of ``image_dir`` in ``workspace``.
 
     See the module docstring for the workspace layout and how stages resume. ``recording``, a
     ``scnet_sfm.viz.Recording``, receives a sample of at most ``rerun_pairs`` of the pairs
-    verified now, and the models.
+    verified now, and the models. ``verify_run`` gives SC-Net's device, batch size and threads;
+    the workspace database is verified in place without a backup (raw matches are never
+    touched). ``overwrite`` verifies every pair again and maps again.
     """
     from .viz import pair_logger
 
@@ -139,20 +109,24 @@ def run(
     list_images(image_dir)  # a missing or empty folder fails before the workspace is made
     workspace.mkdir(parents=True, exist_ok=True)
     database = workspace / DATABASE_NAME
-    progress = options.progress
     extraction = extract_features(database, image_dir, options.extraction, progress=progress)
     matching = match_features(database, options.matching, progress=progress)
-    verify_options = replace(options.verify, backup=False, progress=progress)
+    verify_run = replace(
+        verify_run or VerifyRun(), overwrite=overwrite, backup=False, progress=progress
+    )
+    if verify_run.dry_run or verify_run.output is not None:
+        raise ConfigError("dry_run and output do not apply inside run: it verifies its workspace")
     with pair_logger(recording, database, image_dir, max_pairs=rerun_pairs) as on_pair:
-        verification = verify_database(database, verify_options, on_pair=on_pair)
+        verification = verify_database(database, options.verify, verify_run, on_pair)
     verified_now = verification.pairs_verified + verification.pairs_rejected
     changed = bool(extraction.extracted or matching.matched or verified_now)
-    reconstruct_options = replace(
-        options.reconstruct,
-        overwrite=options.reconstruct.overwrite or changed,
-        progress=progress,
-    )
     reconstruction = reconstruct(
-        database, image_dir, workspace / SPARSE_DIR, reconstruct_options, recording
+        database,
+        image_dir,
+        workspace / SPARSE_DIR,
+        options.reconstruct,
+        recording,
+        overwrite=overwrite or changed,
+        progress=progress,
     )
     return RunReport(str(workspace), extraction, matching, verification, reconstruction)

@@ -36,8 +36,6 @@ class ReconstructOptions:
             for known intrinsics (``ExtractionOptions.camera_params``).
         num_threads: CPU threads; -1 uses all.
         random_seed: fixed so that a re-run maps the same model (-1 seeds from the clock).
-        overwrite: map again although a model exists (replaces the numbered model folders).
-        progress: show progress on stderr.
     """
 
     mapper: str = "incremental"
@@ -45,8 +43,6 @@ class ReconstructOptions:
     refine_intrinsics: bool = True
     num_threads: int = -1
     random_seed: int = 0
-    overwrite: bool = False
-    progress: bool = True
 
     def __post_init__(self) -> None:
         if self.mapper not in MAPPERS:
@@ -134,11 +130,14 @@ def reconstruct(
     output_dir: str | Path,
     options: ReconstructOptions | None = None,
     recording: Recording | None = None,
+    *,
+    overwrite: bool = False,
+    progress: bool = True,
 ) -> ReconstructReport:
     """Map a verified database into sparse models ``output_dir/0``, ``output_dir/1``, ...
 
-    Existing models are kept and summarized unless ``options.overwrite``. ``recording``, a
-    ``scnet_sfm.viz.Recording``, receives each model (new or kept).
+    Existing models are kept and summarized unless ``overwrite``; ``progress`` goes to stderr.
+    ``recording``, a ``scnet_sfm.viz.Recording``, receives each model (new or kept).
 
     Raises:
         DatabaseError: the database cannot be read or has no verified pairs.
@@ -148,7 +147,7 @@ def reconstruct(
     database, image_dir, output_dir = Path(database), Path(image_dir), Path(output_dir)
     num_images = _check_mappable(database, image_dir)
     existing = model_dirs(output_dir)
-    skipped = bool(existing) and not options.overwrite
+    skipped = bool(existing) and not overwrite
     start = time.perf_counter()
     if skipped:
         reconstructions = {int(path.name): pycolmap.Reconstruction(path) for path in existing}
@@ -156,7 +155,7 @@ def reconstruct(
         for path in existing:
             shutil.rmtree(path)
         output_dir.mkdir(parents=True, exist_ok=True)
-        reconstructions = _map(database, image_dir, output_dir, options, num_images)
+        reconstructions = _map(database, image_dir, output_dir, options, num_images, progress)
     if not reconstructions:
         raise MappingError(
             f"no model could be built from {database}: too few verified pairs connect the "
@@ -210,16 +209,17 @@ def _map(
     output_dir: Path,
     options: ReconstructOptions,
     num_images: int,
+    progress: bool,
 ) -> dict[int, pycolmap.Reconstruction]:
     if options.mapper == "global":
         # The global mapper registers all images at once: there is nothing to count.
-        note(options.progress, f"global mapping of {num_images} images")
+        note(progress, f"global mapping of {num_images} images")
         with colmap_errors("global mapping"), quiet_colmap():
             return pycolmap.global_mapping(
                 database, image_dir, output_dir, options.global_options()
             )
     with (
-        registration_bar(num_images, options.progress) as bar,
+        registration_bar(num_images, progress) as bar,
         colmap_errors("incremental mapping"),
         quiet_colmap(),
     ):

@@ -27,10 +27,10 @@ def test_train_command_runs_a_config_with_overrides(tmp_path):
 
     config = Path(__file__).parents[1] / "configs" / "train" / "tiny_test.yaml"
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["train", str(config), str(out), "steps=2"])
+    result = CliRunner().invoke(main, ["train", str(config), str(out), "--set", "steps=2"])
     assert result.exit_code == 0, result.output
     assert (out / "weights.safetensors").is_file()
     assert "weights:" in result.output
-    bad = CliRunner().invoke(main, ["train", str(config), str(tmp_path / "b"), "stpes=2"])
+    bad = CliRunner().invoke(main, ["train", "tiny_test", str(tmp_path / "b"), "--set", "stpes=2"])
     assert bad.exit_code == 1
     assert "stpes" in bad.stderr and "Traceback" not in bad.output

@@ -16,12 +16,13 @@ from scnet_sfm import match, pipeline
 from scnet_sfm import reconstruct as reconstruct_stage
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import open_read_only
+from scnet_sfm.config import load_options
 from scnet_sfm.errors import ConfigError, DatabaseError, MappingError
 from scnet_sfm.extract import ExtractionOptions, extract_features
 from scnet_sfm.match import MatchingOptions, match_features
-from scnet_sfm.pipeline import RunOptions, load_run_options, run
+from scnet_sfm.pipeline import RunOptions, run
 from scnet_sfm.reconstruct import ReconstructOptions, reconstruct
-from scnet_sfm.verify.decide import VerifyOptions
+from scnet_sfm.verify import VerifyOptions, VerifyRun
 
 NUM_IMAGES = 6
 # The synthetic camera: 640 x 480 SIMPLE_RADIAL without distortion.
@@ -71,10 +72,13 @@ def fast_options(weights: Path, **verify) -> RunOptions:
     return RunOptions(
         extraction=ExtractionOptions(single_camera=True, device="cpu", num_threads=2),
         matching=MatchingOptions(mutual_nn=True, device="cpu", num_threads=2),
-        verify=VerifyOptions(weights=weights, device="cpu", **verify),
+        verify=VerifyOptions(weights=weights, **verify),
         reconstruct=ReconstructOptions(num_threads=2),
-        progress=False,
     )
+
+
+# SC-Net on the CPU, no progress bars: what every test run passes to `run`.
+QUIET_CPU = {"verify_run": VerifyRun(device="cpu"), "progress": False}
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +89,9 @@ def finished_run(image_dir, tiny_weights, tmp_path_factory):
     workspace = tmp_path_factory.mktemp("workspace")
     rrd = workspace / "run.rrd" if importlib.util.find_spec("rerun") else None
     with viz.recording(rrd) as opened:
-        report = run(image_dir, workspace, fast_options(tiny_weights), opened, rerun_pairs=4)
+        report = run(
+            image_dir, workspace, fast_options(tiny_weights), opened, rerun_pairs=4, **QUIET_CPU
+        )
     return workspace, report, rrd
 
 
@@ -165,7 +171,7 @@ def test_second_run_does_no_extraction_or_matching(
         monkeypatch.setattr(pycolmap, name, forbidden)
     monkeypatch.setattr(match, "_MATCH_FUNCTIONS", dict.fromkeys(match.MATCHERS, forbidden))
     monkeypatch.setattr(reconstruct_stage, "_map", forbidden)
-    report = run(image_dir, workspace, fast_options(tiny_weights))
+    report = run(image_dir, workspace, fast_options(tiny_weights), **QUIET_CPU)
     assert report.extraction.extracted == 0
     assert report.extraction.skipped == NUM_IMAGES
     assert report.matching.matched == 0
@@ -208,14 +214,9 @@ def test_reconstruct_keeps_existing_models_unless_overwrite(finished_run, image_
     shutil.copytree(workspace / "sparse", output)
     (output / "notes.txt").write_text("kept")
     database = workspace / pipeline.DATABASE_NAME
-    options = ReconstructOptions(num_threads=2, progress=False)
-    assert reconstruct(database, image_dir, output, options).skipped
-    report = reconstruct(
-        database,
-        image_dir,
-        output,
-        ReconstructOptions(num_threads=2, progress=False, overwrite=True),
-    )
+    options = ReconstructOptions(num_threads=2)
+    assert reconstruct(database, image_dir, output, options, progress=False).skipped
+    report = reconstruct(database, image_dir, output, options, overwrite=True, progress=False)
     assert not report.skipped
     assert report.models[0].registered_images == NUM_IMAGES
     assert (output / "notes.txt").read_text() == "kept"  # only numbered models are replaced
@@ -278,7 +279,7 @@ def test_reconstruct_refuses_unverified_database_and_missing_images(image_dir, t
 def test_run_refuses_empty_image_folder_before_making_a_workspace(tmp_path, tiny_weights):
     (tmp_path / "images").mkdir()
     with pytest.raises(MappingError, match="no images"):
-        run(tmp_path / "images", tmp_path / "workspace", fast_options(tiny_weights))
+        run(tmp_path / "images", tmp_path / "workspace", fast_options(tiny_weights), **QUIET_CPU)
     assert not (tmp_path / "workspace").exists()
 
 
@@ -286,15 +287,26 @@ def test_run_refuses_empty_image_folder_before_making_a_workspace(tmp_path, tiny
 
 
 @pytest.mark.parametrize("preset", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.stem)
-def test_presets_load(preset):
-    assert isinstance(load_run_options(preset), RunOptions)
+def test_presets_load_by_name_and_by_path(preset):
+    by_name = load_options(RunOptions, "run", preset.stem)
+    assert isinstance(by_name, RunOptions)
+    assert load_options(RunOptions, "run", preset) == by_name
 
 
-def test_flags_override_presets_and_unset_flags_keep_them():
-    options = load_run_options(
-        CONFIGS / "sequential.yaml",
+def test_unknown_preset_names_the_known_ones():
+    with pytest.raises(ConfigError, match=r"no run preset named 'lose'; known: .*loose"):
+        load_options(RunOptions, "run", "lose")
+
+
+def test_flags_override_set_overrides_which_override_presets():
+    options = load_options(
+        RunOptions,
+        "run",
+        "sequential",
+        ["matching.overlap=5", "reconstruct.mapper=global"],
         {"matching.overlap": 3, "matching.mutual_nn": None, "verify.geometry.min_num_inliers": 30},
     )
+    assert options.reconstruct.mapper == "global"
     assert options.matching.method == "sequential"
     assert options.matching.overlap == 3
     assert options.matching.mutual_nn  # the preset's value: the flag was not given
@@ -320,13 +332,13 @@ def test_matching_options_map_to_pycolmap():
         ({"matching.method": "vocabtree"}, "matching method"),
         ({"matching.max_ratio": 1.5}, "max_ratio"),
         ({"reconstruct.mapper": "hierarchical"}, "mapper"),
-        ({"verify.dry_run": True}, "do not apply inside run"),
+        ({"verify.dry_run": True}, "unknown VerifyOptions key"),
         ({"matching.colour": 1}, "unknown MatchingOptions key"),
     ],
 )
 def test_invalid_options_are_config_errors(overrides, message):
     with pytest.raises(ConfigError, match=message):
-        load_run_options(None, overrides)
+        load_options(RunOptions, "run", None, (), overrides)
 
 
 def test_cuda_without_a_cuda_pycolmap_is_a_clear_error(image_dir, tmp_path, monkeypatch):

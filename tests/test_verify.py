@@ -20,8 +20,10 @@ from click.testing import CliRunner
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, journal_path
-from scnet_sfm.verify import verify_database
-from scnet_sfm.verify.decide import VerifyOptions
+from scnet_sfm.config import from_mapping
+from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
+
+QUIET = VerifyRun(progress=False)
 
 
 def digest(path: Path) -> str:
@@ -72,7 +74,7 @@ def test_verify_recovers_true_inliers_and_mapping_registers_all(
     scene = make_scene(inlier_match_ratio=0.4, images_per_camera=4)
     matches_before = raw_matches(scene.database_path)
     report = verify_database(
-        scene.database_path, VerifyOptions(weights=tiny_weights, mode=mode, progress=False)
+        scene.database_path, VerifyOptions(weights=tiny_weights, mode=mode), QUIET
     )
     assert report.pairs_total == len(scene.true_inliers)
     assert report.pairs_verified == report.pairs_total
@@ -121,14 +123,16 @@ def test_dry_run_writes_nothing(synthetic_scene, tiny_weights):
 
 
 def test_rerun_skips_verified_pairs_unless_overwrite(synthetic_scene, tiny_weights):
-    options = VerifyOptions(weights=tiny_weights, progress=False, backup=False)
-    first = verify_database(synthetic_scene.database_path, options)
-    again = verify_database(synthetic_scene.database_path, options)
+    options = VerifyOptions(weights=tiny_weights)
+    run = VerifyRun(progress=False, backup=False)
+    first = verify_database(synthetic_scene.database_path, options, run)
+    again = verify_database(synthetic_scene.database_path, options, run)
     assert again.pairs_skipped == first.pairs_total
     assert again.pairs_verified + again.pairs_rejected == 0
     forced = verify_database(
         synthetic_scene.database_path,
-        VerifyOptions(weights=tiny_weights, progress=False, backup=False, overwrite=True),
+        options,
+        VerifyRun(progress=False, backup=False, overwrite=True),
     )
     assert forced.pairs_verified == first.pairs_verified
 
@@ -141,7 +145,7 @@ def test_pairs_with_fewer_than_eight_matches_are_rejected(synthetic_scene, tiny_
         few = np.asarray(db.read_matches(image_id1, image_id2))[:5]
         db.delete_matches(image_id1, image_id2)
         db.write_matches(image_id1, image_id2, few)
-    report = verify_database(path, VerifyOptions(weights=tiny_weights, progress=False))
+    report = verify_database(path, VerifyOptions(weights=tiny_weights), QUIET)
     assert report.pairs_rejected >= 1
     assert pair_id not in written_inliers(path)
 
@@ -283,7 +287,7 @@ def test_kill_during_run_leaves_consistent_database_and_rerun_completes(
         assert connection.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     assert raw_matches(path) == matches_before
     report = verify_database(
-        path, VerifyOptions(weights=tiny_weights, progress=False, backup=False)
+        path, VerifyOptions(weights=tiny_weights), VerifyRun(progress=False, backup=False)
     )
     assert report.pairs_skipped >= 3
     assert report.pairs_skipped + report.pairs_verified + report.pairs_rejected == 45
@@ -292,10 +296,9 @@ def test_kill_during_run_leaves_consistent_database_and_rerun_completes(
 
 @pytest.mark.parametrize("name", ["hybrid", "threshold"])
 def test_verify_yaml_presets_load(name):
-    from scnet_sfm.config import load_yaml
+    from scnet_sfm.config import load_options
 
-    path = Path(__file__).parents[1] / "configs" / "verify" / f"{name}.yaml"
-    options = VerifyOptions.from_dict(load_yaml(path))
+    options = load_options(VerifyOptions, "verify", name)
     assert options.mode == name
     assert options.geometry.min_num_inliers == 15
 
@@ -304,9 +307,9 @@ def test_verify_options_reject_unknown_keys():
     from scnet_sfm.errors import ConfigError
 
     with pytest.raises(ConfigError, match="unknown VerifyOptions key"):
-        VerifyOptions.from_dict({"moed": "hybrid"})
+        from_mapping(VerifyOptions, {"moed": "hybrid"})
     with pytest.raises(ConfigError, match="unknown GeometryOptions key"):
-        VerifyOptions.from_dict({"geometry": {"max_error": 3}})
+        from_mapping(VerifyOptions, {"geometry": {"max_error": 3}})
 
 
 def test_results_do_not_depend_on_the_thread_count(synthetic_scene, tiny_weights, tmp_path):

@@ -9,8 +9,7 @@ from click.testing import CliRunner
 
 from scnet_sfm import viz
 from scnet_sfm.cli import main
-from scnet_sfm.verify import verify_database
-from scnet_sfm.verify.decide import VerifyOptions
+from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
 
 pytest.importorskip("rerun")  # rerun-sdk needs Python >= 3.11
 
@@ -73,10 +72,11 @@ def scene_with_images(make_scene, tmp_path):
 
 
 def verify_with_recording(scene, weights, rrd, images=None, **logger_options):
-    options = VerifyOptions(weights=weights, device="cpu", dry_run=True, progress=False)
+    options = VerifyOptions(weights=weights)
+    run = VerifyRun(device="cpu", dry_run=True, progress=False)
     with viz.recording(rrd) as opened:
         logger = viz.PairLogger(opened, scene.database_path, images, **logger_options)
-        verify_database(scene.database_path, options, on_pair=logger)
+        verify_database(scene.database_path, options, run, on_pair=logger)
         logger.finish()
     return logger
 

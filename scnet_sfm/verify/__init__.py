@@ -40,12 +40,12 @@ from ..device import resolve_device
 from ..errors import DatabaseError
 from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches
 from .decide import decide
-from .options import MODES, VerifyOptions
+from .options import MODES, VerifyOptions, VerifyRun
 from .predict import load_model, predict_logits
 
 PairCallback = Callable[[PairInput, np.ndarray, "pycolmap.TwoViewGeometry | None"], None]
 
-__all__ = ["MODES", "PairCallback", "VerifyOptions", "VerifyReport", "verify_database"]
+__all__ = ["MODES", "PairCallback", "VerifyOptions", "VerifyReport", "VerifyRun", "verify_database"]
 
 
 @dataclass
@@ -83,25 +83,25 @@ class VerifyReport:
         )
 
 
-def prepare_target(path: Path, options: VerifyOptions, scratch: Path) -> tuple[Path, str | None]:
+def prepare_target(path: Path, run: VerifyRun, scratch: Path) -> tuple[Path, str | None]:
     """The database to work on and the backup made, if any.
 
     pycolmap writes the file header whenever it opens a database, so a dry run works on a
     scratch copy (with the journal, to report what a real run would skip).
     """
-    if options.dry_run:
+    if run.dry_run:
         target = scratch / path.name
         colmap.copy_database(path, target)
         journal = colmap.journal_path(path)
         if journal.exists():
             shutil.copyfile(journal, colmap.journal_path(target))
         return target, None
-    if options.output is not None:
-        if options.output.exists():
-            raise DatabaseError(f"--output {options.output} exists; choose a new path")
-        colmap.copy_database(path, options.output)
-        return options.output, None
-    if not options.backup:
+    if run.output is not None:
+        if run.output.exists():
+            raise DatabaseError(f"--output {run.output} exists; choose a new path")
+        colmap.copy_database(path, run.output)
+        return run.output, None
+    if not run.backup:
         return path, None
     return path, str(colmap.backup_database(path))
 
@@ -109,52 +109,57 @@ def prepare_target(path: Path, options: VerifyOptions, scratch: Path) -> tuple[P
 def verify_database(
     path: str | Path,
     options: VerifyOptions | None = None,
+    run: VerifyRun | None = None,
     on_pair: PairCallback | None = None,
 ) -> VerifyReport:
     """Verify every matched pair of a COLMAP database with SC-Net. See the module docstring.
+
+    ``options`` decide the pairs; ``run`` says how this run goes (device, batches, backup,
+    dry run, output copy, progress).
 
     ``on_pair(item, logits, geometry)`` is called for each scored pair (e.g. to log it to
     rerun). Input a user must fix raises DatabaseError / WeightsError before anything is
     written, and leaves the database byte-identical.
     """
     options = options or VerifyOptions()
+    run = run or VerifyRun()
     path = Path(path)
     start = time.perf_counter()
     colmap.check_database(path)
     colmap.check_keypoints(path)
-    device = resolve_device(options.device)
+    device = resolve_device(run.device)
     model = load_model(options.weights, device)
     with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
-        target, backup = prepare_target(path, options, Path(scratch))
+        target, backup = prepare_target(path, run, Path(scratch))
         report = VerifyReport(
-            database=str(path if options.dry_run else target),
-            dry_run=options.dry_run,
+            database=str(path if run.dry_run else target),
+            dry_run=run.dry_run,
             backup=backup,
             mode=options.mode,
             device=str(device),
         )
-        if options.overwrite and not options.dry_run:
+        if run.overwrite and not run.dry_run:
             colmap.reset_journal(target)
         with ColmapDatabase(target) as db:
-            run_batches(db, model, options, device, report, on_pair)
+            run_batches(db, model, options, run, device, report, on_pair)
     report.seconds = time.perf_counter() - start
     return report
 
 
-def run_batches(db, model, options, device, report, on_pair) -> None:
+def run_batches(db, model, options, run, device, report, on_pair) -> None:
     """Verify the pairs not yet done, one transaction (and journal line) per batch."""
     reader = PairReader(db)
     pair_ids = db.pair_ids()
-    done = set() if options.overwrite else db.completed_pair_ids()
+    done = set() if run.overwrite else db.completed_pair_ids()
     todo = [pair_id for pair_id in pair_ids if pair_id not in done]
     report.pairs_total = len(pair_ids)
     report.pairs_skipped = len(pair_ids) - len(todo)
-    threads = options.num_threads or os.cpu_count() or 1
-    with progress_bar(len(todo), options.progress) as progress, ThreadPoolExecutor(threads) as pool:
-        for chunk_ids in batches(todo, options.batch_size):
+    threads = run.num_threads or os.cpu_count() or 1
+    with progress_bar(len(todo), run.progress) as progress, ThreadPoolExecutor(threads) as pool:
+        for chunk_ids in batches(todo, run.batch_size):
             chunk = list(db.iter_pairs(chunk_ids))
             results = verify_chunk(model, reader, chunk, options, device, on_pair, pool)
-            if not options.dry_run:
+            if not run.dry_run:
                 items = [(p.image_id1, p.image_id2, g) for p, g in results]
                 colmap.append_journal(db.path, db.write_geometries(items))
             for pair, geometry in results:

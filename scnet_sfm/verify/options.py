@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..config import from_mapping
 from ..device import check_device_name
 from ..errors import ConfigError
 from ..two_view import GeometryOptions
@@ -15,13 +14,11 @@ MODES = ("hybrid", "threshold")
 
 @dataclass(frozen=True)
 class VerifyOptions:
-    """Options of :func:`verify_database`.
+    """How pairs are decided: the settings a preset (``configs/verify/*.yaml``) names.
 
     Attributes:
         weights: SC-Net weights file; None uses the weights shipped with the package.
-        device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
-        batch_size: pairs per forward pass and per database transaction.
-        mode: ``hybrid`` (default, see README for the measurements) or ``threshold``.
+        mode: ``hybrid`` (default; docs/verification.md says why) or ``threshold``.
         logit_threshold: inlier cut of the ``threshold`` mode (paper: 0).
         prune_threshold: keep cut of the ``hybrid`` mode's pruned hypothesis; below 0 so that
             borderline inliers reach the robust estimator, which then decides (the PROSAC
@@ -29,45 +26,53 @@ class VerifyOptions:
         geometry: pycolmap estimation options (COLMAP's defaults: 15 inliers, 4 px).
         max_chance_probability: a geometry whose inlier count random matches would reach with
             at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).
-            1e-10 per model leaves about 1e-6 after RANSAC's 10,000 hypotheses; chosen on the
-            held-apart development scenes (README, model card).
-        overwrite: re-verify pairs this tool already verified.
-        dry_run: score and estimate but write nothing.
-        backup: copy the database before changing it in place.
-        output: write into a copy at this path instead of changing the input.
-        progress: show a progress bar on stderr.
-        num_threads: threads for pycolmap's estimation (it releases the GIL); 0 = all cores.
+            1e-10 per model leaves about 1e-6 after RANSAC's 10,000 hypotheses.
     """
 
     weights: Path | None = None
-    device: str = "auto"
-    batch_size: int = 16
     mode: str = "hybrid"
     logit_threshold: float = 0.0
     prune_threshold: float = -2.0
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
     max_chance_probability: float = 1e-10
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not 0 < self.max_chance_probability <= 1:
+            raise ConfigError(
+                f"max_chance_probability must be in (0, 1], got {self.max_chance_probability}"
+            )
+
+
+@dataclass(frozen=True)
+class VerifyRun:
+    """How one run goes: where it writes, on what hardware, how it reports. None of it changes
+    a pair's decision.
+
+    Attributes:
+        device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``, for SC-Net.
+        batch_size: pairs per forward pass and per database transaction.
+        num_threads: threads for pycolmap's estimation (it releases the GIL); 0 = all cores.
+        overwrite: re-verify pairs this tool already verified.
+        dry_run: score and estimate but write nothing.
+        backup: copy the database before changing it in place.
+        output: write into a copy at this path instead of changing the input.
+        progress: show a progress bar on stderr.
+    """
+
+    device: str = "auto"
+    batch_size: int = 16
+    num_threads: int = 0
     overwrite: bool = False
     dry_run: bool = False
     backup: bool = True
     output: Path | None = None
     progress: bool = True
-    num_threads: int = 0
-
-    @classmethod
-    def from_dict(cls, values: dict) -> VerifyOptions:
-        """From a mapping such as ``configs/verify/*.yaml``; unknown keys are rejected."""
-        return from_mapping(cls, values)
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.batch_size < 1:
             raise ConfigError(f"batch_size must be at least 1, got {self.batch_size}")
-        if not 0 < self.max_chance_probability <= 1:
-            raise ConfigError(
-                f"max_chance_probability must be in (0, 1], got {self.max_chance_probability}"
-            )
         if self.num_threads < 0:
             raise ConfigError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
         check_device_name(self.device)
