@@ -1,5 +1,11 @@
 """The click layer: commands call the library and turn user errors into one line."""
 
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
 from click.testing import CliRunner
 
 from scnet_sfm.cli import main
@@ -23,8 +29,6 @@ def test_model_info_bad_weights_is_one_line(tmp_path):
 
 
 def test_train_command_runs_a_config_with_overrides(tmp_path):
-    from pathlib import Path
-
     config = Path(__file__).parents[1] / "configs" / "train" / "tiny_test.yaml"
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["train", str(config), str(out), "--set", "steps=2"])
@@ -34,3 +38,69 @@ def test_train_command_runs_a_config_with_overrides(tmp_path):
     bad = CliRunner().invoke(main, ["train", "tiny_test", str(tmp_path / "b"), "--set", "stpes=2"])
     assert bad.exit_code == 1
     assert "stpes" in bad.stderr and "Traceback" not in bad.output
+
+
+def test_help_loads_neither_torch_nor_pycolmap():
+    code = (
+        "import sys; from click.testing import CliRunner; from scnet_sfm.cli import main; "
+        "result = CliRunner().invoke(main, ['--help']); assert result.exit_code == 0; "
+        "print(sorted(m for m in ('torch', 'pycolmap', 'cv2', 'scipy') if m in sys.modules))"
+    )
+    loaded = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    )
+    assert loaded.stdout.strip() == "[]"
+
+
+def test_every_command_takes_config_and_set():
+    for command in ("verify", "evaluate", "reconstruct", "run", "train"):
+        result = CliRunner().invoke(main, [command, "--help"])
+        assert result.exit_code == 0, result.output
+        assert "--config" in result.output or command == "train", command
+        assert "--set KEY=VALUE" in result.output, command
+
+
+def test_unknown_preset_is_one_line(tmp_path):
+    result = CliRunner().invoke(main, ["verify", str(tmp_path / "db.db"), "--config", "hybird"])
+    assert result.exit_code == 1
+    assert "no verify preset named 'hybird'; known: hybrid, threshold" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch, tmp_path):
+    """Only ScnetError becomes a one-line message: anything else is a bug and propagates."""
+    from scnet_sfm import config
+
+    def broken(*args, **kwargs):
+        raise ValueError("a shape error inside the library")
+
+    monkeypatch.setattr(config, "load_options", broken)
+    result = CliRunner().invoke(main, ["verify", str(tmp_path / "db.db")])
+    assert isinstance(result.exception, ValueError)
+
+
+def test_the_wheel_ships_presets_and_weights(tmp_path):
+    """`--config loose` must work from a non-editable install: the presets are package data."""
+    pytest.importorskip("setuptools")
+    root = Path(__file__).parents[1]
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(root),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    (wheel,) = tmp_path.glob("*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    presets = {p.relative_to(root).as_posix() for p in (root / "configs").glob("*/*.yaml")}
+    assert presets and {f"scnet_sfm/{p}" for p in presets} <= names
+    assert "scnet_sfm/model/weights/scnet-small.safetensors" in names
