@@ -1,7 +1,7 @@
 """Rerun recordings of verification and mapping.
 
-Importing this module imports nothing heavy and starts nothing; rerun-sdk (Python >= 3.11) is
-imported when a recording opens. ``recording(path, spawn=...)`` yields a :class:`Recording`;
+Importing this module starts nothing; rerun-sdk (Python >= 3.11) is imported only when a
+recording opens. ``recording(path, spawn=...)`` yields a :class:`Recording`;
 :class:`PairLogger` is the ``on_pair`` callback of ``verify_database``;
 :func:`log_reconstruction` logs a sparse model. On close the recording gets a blueprint with
 one tab per logged part.
@@ -31,11 +31,11 @@ downscaled, and the recording streams to its sinks as it goes.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import sys
 import uuid
-from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -174,7 +174,8 @@ class ImageSource:
     def __init__(self, image_dir: str | Path | None, max_side: int) -> None:
         self.image_dir = Path(image_dir) if image_dir is not None else None
         self.max_side = max_side
-        self._cache: OrderedDict[str, np.ndarray | None] = OrderedDict()
+        # Pairs share images: each is decoded once while it is in use.
+        self._decoded = functools.lru_cache(maxsize=_IMAGE_CACHE_SIZE)(self._read)
 
     def scale(self, width: int, height: int) -> float:
         return min(1.0, self.max_side / max(width, height, 1))
@@ -187,14 +188,7 @@ class ImageSource:
         """(h, w, 3) BGR uint8 at the scaled camera size; None if missing or unreadable."""
         if self.image_dir is None:
             return None
-        if name in self._cache:
-            self._cache.move_to_end(name)
-            return self._cache[name]
-        pixels = self._read(self.image_dir / name, self.scaled_size(width, height))
-        self._cache[name] = pixels
-        if len(self._cache) > _IMAGE_CACHE_SIZE:
-            self._cache.popitem(last=False)
-        return pixels
+        return self._decoded(self.image_dir / name, self.scaled_size(width, height))
 
     @staticmethod
     def _read(path: Path, size: tuple[int, int]) -> np.ndarray | None:

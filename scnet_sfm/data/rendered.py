@@ -57,6 +57,7 @@ from ..epipolar import (
     COLMAP_FOCAL_GUESS,
     essential_from_pose,
     essential_in_intrinsics,
+    relative_pose,
     rotation_from_axis_angle,
     symmetric_epipolar_distance,
 )
@@ -558,11 +559,6 @@ def transfer_errors(
     return errors
 
 
-def _relative_pose(view1: View, view2: View) -> tuple[np.ndarray, np.ndarray]:
-    rotation = view2.R @ view1.R.T
-    return rotation, view2.t - rotation @ view1.t
-
-
 def _camera(K: np.ndarray, width: int, height: int) -> pycolmap.Camera:
     return pycolmap.Camera(
         model="PINHOLE", width=width, height=height, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
@@ -575,7 +571,7 @@ def _guessed_intrinsics(width: int, height: int) -> np.ndarray:
 
 def label_matches(x1, x2, view1: View, view2: View, renderings, options: RenderOptions):
     """(distances [K] float32, E [3, 3], R, unit t) of matched pixels x1 -> x2 (module doc)."""
-    rotation, translation = _relative_pose(view1, view2)
+    rotation, translation = relative_pose(view1.R, view1.t, view2.R, view2.t)
     translation = translation / np.linalg.norm(translation)
     essential = essential_from_pose(rotation, translation)
     width, height = options.image_size
