@@ -18,6 +18,7 @@ from scnet_sfm import evaluate as ev
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase
 from scnet_sfm.epipolar import rotation_from_axis_angle
+from scnet_sfm.errors import DatabaseError
 
 # --------------------------------------------------------------------------- fixtures
 
@@ -93,55 +94,60 @@ def db_copy(scene, tmp_path) -> Path:
     return path
 
 
-# --------------------------------------------------------------------------- metrics
-
-
-def test_auc_of_perfect_poses_is_100():
-    assert ev.pose_auc([0.0] * 10, [5, 10, 20]) == pytest.approx([100, 100, 100])
-
-
-def test_auc_known_values():
-    # Recall rises linearly from 0 at 0 deg to 1 at 5 deg, then stays: area 2.5 + 5 over 10.
-    assert ev.pose_auc([5.0], [10.0]) == pytest.approx([75.0])
-    # Failures (infinite errors) count in the denominator.
-    assert ev.pose_auc([0.0, math.inf], [5.0]) == pytest.approx([50.0])
-    assert ev.pose_auc([], [5.0]) == [0.0]
-
-
-def test_map_is_oanets_mean_over_5_degree_bins():
-    errors = [1.0, 7.0, 12.0, math.inf]
-    # mAP@5: fraction < 5; mAP@20: mean of the fractions < 5, 10, 15, 20.
-    assert ev.mean_average_precision(errors, [5, 20]) == pytest.approx([25.0, 56.25])
-
-
-def test_relative_pose_errors_known_rotation_and_translation():
-    rotation = rotation_from_axis_angle(np.radians([0.0, 3.0, 0.0]))
-    translation = np.array([1.0, 0.0, 0.0])
-    r_err, t_err = ev.relative_pose_errors(rotation, -translation, np.eye(3), translation)
-    assert r_err == pytest.approx(3.0)
-    assert t_err == pytest.approx(0.0, abs=1e-6)  # direction sign is ignored
-    _, t_err = ev.relative_pose_errors(np.eye(3), [0, 0, 2.0], np.eye(3), translation)
-    assert t_err == pytest.approx(90.0)
+# --------------------------------------------------------------------------- scores
 
 
 def test_pair_scores_f_score_and_bad_pairs():
     good = ev.PairPrediction("a", "b", 100, 50, True, 50, 50, 0.0, 0.0)
     bad = ev.PairPrediction("a", "c", 100, 0, False, 40, 4, 30.0, 10.0)
     rejected = ev.PairPrediction("b", "c", 100, 40, True, 0, 0)
-    scores = ev.score_pairs([good, bad, rejected], ev.EvaluateOptions())
+    scores = ev.score_predictions([good, bad, rejected], ev.EvaluateOptions())
     assert (scores.pairs, scores.overlap_pairs, scores.verified_pairs) == (3, 2, 2)
     assert scores.bad_pairs == 1  # non-overlapping pairs still count when verified
-    assert scores.f_score == pytest.approx(0.5)  # 1 for the good pair, 0 for the rejected one
-    assert scores.auc[5.0] == pytest.approx(50.0)
+    # 1 for the good pair, 0 for the rejected one
+    assert scores.f_score == pytest.approx(0.5)
+    assert scores.auc[5.0] == pytest.approx(50.0)  # percent
+    assert scores.map[5.0] == pytest.approx(50.0)
     assert math.isinf(rejected.pose_error)
+    assert bad.pose_error == 30.0
+
+
+def test_mean_pair_f_differs_from_the_f_of_means():
+    # precision 1, recall 0.5 (F 2/3) and precision 0.5, recall 1 (F 2/3): the mean of the
+    # per-pair F is 2/3, while F of the mean precision and recall (0.75, 0.75) would be 0.75.
+    high_precision = ev.PairPrediction("a", "b", 100, 20, True, 10, 10)
+    high_recall = ev.PairPrediction("a", "c", 100, 10, True, 20, 10)
+    scores = ev.score_predictions([high_precision, high_recall], ev.EvaluateOptions())
+    assert (scores.precision, scores.recall) == pytest.approx((0.75, 0.75))
+    assert scores.f_score == pytest.approx(2 / 3)
+
+
+def test_no_overlapping_pair_scores_zero():
+    scores = ev.score_predictions([], ev.EvaluateOptions())
+    assert scores.f_score == scores.precision == 0.0
+    assert scores.auc[5.0] == scores.map[20.0] == 0.0
+    assert math.isinf(scores.median_pose_error)
 
 
 def test_sweep_with_perfect_logits():
     labels = np.array([True, True, False, False])
     truth = ev.PairTruth("a", "b", np.zeros((4, 2), np.uint32), labels, overlap=True)
     sweep = ev.sweep_logit_threshold({1: truth}, {1: np.array([3.0, 1.0, -1.0, -3.0])}, [0.0, 2.0])
-    assert sweep.f_score == pytest.approx((1.0, 2 / 3))
+    assert sweep.mean_pair_f_score == pytest.approx((1.0, 2 / 3))
     assert sweep.precision == pytest.approx((1.0, 1.0))
+    assert sweep.recall == pytest.approx((1.0, 0.5))
+
+
+def test_sweep_counts_a_pair_without_logits_as_predicting_nothing():
+    labels = np.array([True, False])
+    truths = {
+        1: ev.PairTruth("a", "b", np.zeros((2, 2), np.uint32), labels, overlap=True),
+        2: ev.PairTruth("a", "c", np.zeros((2, 2), np.uint32), labels, overlap=True),
+        3: ev.PairTruth("b", "c", np.zeros((2, 2), np.uint32), labels, overlap=False),
+    }
+    sweep = ev.sweep_logit_threshold(truths, {1: np.array([1.0, -1.0])}, [0.0])
+    assert sweep.mean_pair_f_score == pytest.approx((0.5,))  # pair 2 scores 0, 3 is left out
+    assert ev.sweep_logit_threshold({}, {}, [0.0, 1.0]).recall == (0.0, 0.0)
 
 
 # --------------------------------------------------------------------------- alignment
@@ -198,6 +204,11 @@ def test_ground_truth_formats_agree(scene, form):
         ("[]", "must map image names"),
         ('{"a.jpg": {"K": [[1, 0, 0]], "R": [], "t": [0, 0, 0]}}', "needs K"),
         (
+            '{"a.jpg": {"K": [[1, 0, 0]], "R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,0], '
+            '"width": 10, "height": 10}}',
+            r"needs K.*K is \(1, 3\)",
+        ),
+        (
             '{"a.jpg": {"K": [[1,0,0],[0,1,0],[0,0,1]], "R": [[2,0,0],[0,1,0],[0,0,1]], '
             '"t": [0,0,0], "width": 10, "height": 10}}',
             "not a rotation",
@@ -216,6 +227,20 @@ def test_folder_without_model_is_an_error(tmp_path):
         ev.load_ground_truth(tmp_path)
     with pytest.raises(ev.EvaluationError, match="not found"):
         ev.load_ground_truth(tmp_path / "missing")
+
+
+def test_unreadable_model_is_one_clear_error(scene, tmp_path):
+    for name in ("cameras.bin", "images.bin"):
+        (tmp_path / name).write_bytes(b"not a model")
+    with pytest.raises(DatabaseError, match="holds no readable COLMAP model"):
+        ev.load_ground_truth(tmp_path)
+    with pytest.raises(DatabaseError, match="sparse model folder not found"):
+        ev.evaluate(
+            scene["db"],
+            scene["model"],
+            model_path=tmp_path / "missing",
+            predictions_path=tmp_path / "p.json",
+        )
 
 
 # --------------------------------------------------------------------------- evaluate_database
@@ -358,7 +383,7 @@ def test_cli_evaluate_sweeps_logits_with_weights(scene, random_weights, tmp_path
     args += ["--device", "cpu", "--plots", str(tmp_path), "--predictions", str(tmp_path / "p.json")]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
-    assert "SC-Net logit sweep: best F" in result.output
+    assert "SC-Net logit sweep: best mean per-pair F" in result.output
     assert (tmp_path / "f_score_vs_threshold.png").is_file()
 
 
@@ -388,7 +413,7 @@ def test_benchmark_methods_write_evaluable_geometries(benchmark, scene, random_w
     with colmap.open_read_only(scene["db"]) as reader:
         truths = ev.label_pairs(reader, gt, ev.EvaluateOptions())
     assert set(logits) == set(truths)  # the hybrid run kept every pair's logits
-    assert len(ev.sweep_logit_threshold(truths, logits).f_score) == 41
+    assert len(ev.sweep_logit_threshold(truths, logits).mean_pair_f_score) == 41
     text = benchmark.table(rows, "header")
     assert text.count("\n| synthetic | raw |") == 6
 

@@ -26,6 +26,7 @@ from ..errors import DatabaseError
 from .copies import backup_database, copy_database, fresh_copy
 from .database import ColmapDatabase, GeometryItem, ImagePair
 from .journal import PairVerdict, append_journal, journal_path, load_journal, reset_journal
+from .model import cam2_from_cam1, read_model
 from .pairing import PairingOptions, planned_pair_ids
 from .reader import DatabaseReader, open_read_only
 from .validate import check_database, check_keypoints
@@ -40,6 +41,7 @@ __all__ = [
     "PairingOptions",
     "append_journal",
     "backup_database",
+    "cam2_from_cam1",
     "check_database",
     "check_keypoints",
     "copy_database",
@@ -48,5 +50,6 @@ __all__ = [
     "load_journal",
     "open_read_only",
     "planned_pair_ids",
+    "read_model",
     "reset_journal",
 ]

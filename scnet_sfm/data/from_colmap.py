@@ -29,7 +29,7 @@ import numpy as np
 import pycolmap
 
 from .. import colmap
-from ..colmap import ColmapDatabase, ImagePair
+from ..colmap import ColmapDatabase, ImagePair, cam2_from_cam1
 from ..data.dataset import PAD_DISTANCE, PairRecord, write_pairs
 from ..epipolar import essential_from_pose, symmetric_epipolar_distance
 from ..errors import DataError
@@ -93,19 +93,6 @@ class ExportReport:
         )
 
 
-def load_model(model_dir: str | Path) -> pycolmap.Reconstruction:
-    """Read a COLMAP sparse model folder (binary or text), or raise one clear DataError."""
-    model_dir = Path(model_dir)
-    if not model_dir.is_dir():
-        raise DataError(f"sparse model folder not found: {model_dir} (pass e.g. sparse/0)")
-    try:
-        return pycolmap.Reconstruction(model_dir)
-    except ValueError as error:
-        raise DataError(
-            f"{model_dir} holds no COLMAP model (need cameras, images, points3D .bin or .txt)"
-        ) from error
-
-
 class ModelCameraReader(PairReader):
     """PairReader that normalizes through the model's cameras (for labels, not for inputs)."""
 
@@ -129,17 +116,12 @@ def registered_images(
     }
 
 
-def relative_pose(image1: pycolmap.Image, image2: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) of cam2_from_cam1, x2 = R x1 + t, with t not yet normalized."""
-    cam2_from_cam1 = image2.cam_from_world() * image1.cam_from_world().inverse()
-    return cam2_from_cam1.rotation.matrix(), np.asarray(cam2_from_cam1.translation)
-
-
 def label_pair(
     inputs: PairReader, labels: ModelCameraReader, images: dict, pair: ImagePair, source: str
 ) -> PairRecord | str:
     """The labelled record of one pair, or the reason it is skipped."""
-    rotation, translation = relative_pose(images[pair.image_id1], images[pair.image_id2])
+    image1, image2 = images[pair.image_id1], images[pair.image_id2]
+    rotation, translation = cam2_from_cam1(image1.cam_from_world(), image2.cam_from_world())
     baseline = np.linalg.norm(translation)
     if baseline < MIN_BASELINE:
         return SKIP_NO_BASELINE
@@ -149,7 +131,6 @@ def label_pair(
     corr = normalized.corr.astype(np.float64)
     distances = symmetric_epipolar_distance(essential, corr[:, :2], corr[:, 2:])
     distances[~normalized.valid] = PAD_DISTANCE
-    image1, image2 = images[pair.image_id1], images[pair.image_id2]
     return PairRecord(
         inputs.read(pair).corr,
         distances.astype(np.float32),
@@ -212,7 +193,7 @@ def export_colmap_pairs(
         raise DataError(f"{output} exists; pass --overwrite to replace it")
     colmap.check_database(database)
     colmap.check_keypoints(database)
-    model = load_model(model_dir)
+    model = colmap.read_model(model_dir)
     source = options.source or database.resolve().parent.name
     report = ExportReport(output=str(output))
     generator = json.dumps(
