@@ -8,10 +8,12 @@ flags override both. Defaults live only in the option dataclasses.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -61,6 +63,103 @@ def given(**values):
     return {key: value for key, value in values.items() if value is not None}
 
 
+@dataclasses.dataclass(frozen=True)
+class KeyFlag:
+    """A flag that sets one option key; unset (None) it keeps the preset's or dataclass' value.
+
+    ``decl`` is click's (``--mode``, or ``--on/--off`` for a switch); ``type`` its value type.
+    """
+
+    decl: str
+    key: str
+    help: str
+    type: Any = None
+
+
+def key_flags(flags: tuple[KeyFlag, ...], section: str = ""):
+    """Add ``flags`` to a command; their values reach it as ``<section>_<key>`` arguments."""
+
+    def decorate(command):
+        for flag in reversed(flags):
+            name = f"{section}.{flag.key}".strip(".").replace(".", "_")
+            kwargs = {"default": None} if "/" in flag.decl else {"type": flag.type}
+            command = click.option(flag.decl, name, help=flag.help, **kwargs)(command)
+        return command
+
+    return decorate
+
+
+def pop_key_flags(values: dict, flags: tuple[KeyFlag, ...], section: str = "") -> dict:
+    """Remove ``flags``' arguments from ``values``; returns them by dotted option key."""
+    keys = [f"{section}.{flag.key}".strip(".") for flag in flags]
+    return {key: values.pop(key.replace(".", "_")) for key in keys}
+
+
+_PATH = click.Path(path_type=Path)
+# The decision rule's flags: `verify` sets VerifyOptions keys, `run` its verify section's.
+VERIFY_FLAGS = (
+    KeyFlag("--weights", "weights", "SC-Net weights (default: shipped)", _PATH),
+    KeyFlag(
+        "--mode",
+        "mode",
+        "hybrid: SC-Net prunes, pycolmap's RANSAC decides; threshold: logit > cut",
+        click.Choice(["hybrid", "threshold"]),
+    ),
+    KeyFlag("--logit-threshold", "logit_threshold", "inlier cut (threshold mode)", float),
+    KeyFlag("--prune-threshold", "prune_threshold", "keep cut (hybrid mode)", float),
+    KeyFlag("--min-inliers", "geometry.min_num_inliers", "fewer inliers: no geometry", int),
+    KeyFlag("--max-error", "geometry.max_error_px", "RANSAC error threshold in pixels", float),
+    KeyFlag(
+        "--max-chance",
+        "max_chance_probability",
+        "reject a geometry random matches reach this likely (1: off)",
+        float,
+    ),
+)
+RECONSTRUCT_FLAGS = (
+    KeyFlag(
+        "--mapper",
+        "mapper",
+        "pycolmap's incremental or global (GLOMAP) mapper",
+        click.Choice(["incremental", "global"]),
+    ),
+    KeyFlag(
+        "--multiple-models/--single-model",
+        "multiple_models",
+        "map left-over images into more models",
+    ),
+    KeyFlag(
+        "--refine-intrinsics/--fix-intrinsics",
+        "refine_intrinsics",
+        "refine focal length and distortion (fix them for known intrinsics)",
+    ),
+    KeyFlag("--seed", "random_seed", "mapper random seed (-1: from the clock)", int),
+)
+EXTRACTION_FLAGS = (
+    KeyFlag("--camera-model", "camera_model", "COLMAP camera model"),
+    KeyFlag("--single-camera/--no-single-camera", "single_camera", "one camera for all images"),
+    KeyFlag("--camera-params", "camera_params", 'known intrinsics, e.g. "1500,960,540,0"'),
+    KeyFlag("--max-image-size", "max_image_size", "longest image side", int),
+    KeyFlag("--max-num-features", "max_num_features", "SIFT features per image", int),
+)
+MATCHING_FLAGS = (
+    KeyFlag("--matcher", "method", "pairs to match", click.Choice(["exhaustive", "sequential"])),
+    KeyFlag(
+        "--mutual-nn/--ratio-test",
+        "mutual_nn",
+        "mutual nearest neighbours without the ratio test (SC-Net prunes)",
+    ),
+    KeyFlag("--max-ratio", "max_ratio", "ratio test threshold", float),
+    KeyFlag("--max-num-matches", "max_num_matches", "matches per pair", int),
+    KeyFlag("--overlap", "overlap", "sequential: following images matched", int),
+    KeyFlag(
+        "--quadratic-overlap/--no-quadratic-overlap",
+        "quadratic_overlap",
+        "sequential: also images 2, 4, 8, ... ahead",
+    ),
+)
+
+
 @click.group()
 @click.version_option(__version__, prog_name="scnet-sfm")
 def main() -> None:
@@ -85,21 +184,7 @@ def model_info(preset: str, weights: str | None) -> None:
 @main.command()
 @click.argument("database", type=click.Path(path_type=Path))
 @preset_options("verify")
-@click.option(
-    "--weights", type=click.Path(path_type=Path), help="SC-Net weights (default: shipped)"
-)
-@click.option(
-    "--mode",
-    type=click.Choice(["hybrid", "threshold"]),
-    help="hybrid: SC-Net prunes, pycolmap's RANSAC decides; threshold: logit > cut",
-)
-@click.option("--logit-threshold", type=float, help="inlier cut (threshold mode)")
-@click.option("--prune-threshold", type=float, help="keep cut (hybrid mode)")
-@click.option("--min-inliers", type=int, help="fewer inliers: no geometry")
-@click.option("--max-error", type=float, help="RANSAC error threshold in pixels")
-@click.option(
-    "--max-chance", type=float, help="reject a geometry random matches reach this likely (1: off)"
-)
+@key_flags(VERIFY_FLAGS)
 @click.option("--device", type=_DEVICE_CHOICE, help="SC-Net's device (auto: CUDA if available)")
 @click.option("--batch-size", type=int, help="pairs per forward pass and transaction")
 @click.option("--num-threads", type=int, help="estimation threads (0: all cores)")
@@ -121,7 +206,10 @@ def model_info(preset: str, weights: str | None) -> None:
 )
 @user_errors
 def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs, **flags) -> None:
-    """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries."""
+    """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries.
+
+    The rule's options and their defaults: `scnet-sfm config verify [PRESET]`.
+    """
     from .config import load_options
     from .verify import VerifyOptions, VerifyRun, verify_database
     from .viz import pair_logger, recording
@@ -135,28 +223,14 @@ def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs,
         backup=not flags.pop("no_backup"),
         progress=not flags.pop("quiet") and not as_json,
     )
-    keys = {name: _VERIFY_FLAG_KEYS[name] for name in flags}
-    options = load_options(
-        VerifyOptions, "verify", config, overrides, {keys[n]: v for n, v in flags.items()}
-    )
+    values = pop_key_flags(flags, VERIFY_FLAGS)
+    options = load_options(VerifyOptions, "verify", config, overrides, values)
     with (
         recording(rerun, spawn=spawn, name="scnet-sfm verify") as opened,
         pair_logger(opened, database, images, max_pairs=rerun_pairs) as on_pair,
     ):
         report = verify_database(database, options, run, on_pair=on_pair)
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
-
-
-# Flag -> VerifyOptions key; the same keys serve `run` under its verify section.
-_VERIFY_FLAG_KEYS = {
-    "weights": "weights",
-    "mode": "mode",
-    "logit_threshold": "logit_threshold",
-    "prune_threshold": "prune_threshold",
-    "min_inliers": "geometry.min_num_inliers",
-    "max_error": "geometry.max_error_px",
-    "max_chance": "max_chance_probability",
-}
 
 
 @main.command()
@@ -225,27 +299,13 @@ def evaluate(
     click.echo(json.dumps(evaluation.to_dict(), indent=2) if as_json else evaluation.summary())
 
 
-_MAPPER_CHOICE = click.Choice(["incremental", "global"])
-
-
 @main.command()
 @click.argument("database", type=click.Path(path_type=Path))
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("output", type=click.Path(path_type=Path))
 @preset_options("reconstruct")
-@click.option(
-    "--mapper", type=_MAPPER_CHOICE, help="pycolmap's incremental or global (GLOMAP) mapper"
-)
-@click.option(
-    "--multiple-models/--single-model", default=None, help="map left-over images into more models"
-)
-@click.option(
-    "--refine-intrinsics/--fix-intrinsics",
-    default=None,
-    help="refine focal length and distortion (fix them for known intrinsics)",
-)
-@click.option("--num-threads", type=int, help="CPU threads (-1: all)")
-@click.option("--seed", type=int, help="random seed (-1: from the clock)")
+@key_flags(RECONSTRUCT_FLAGS)
+@click.option("--num-threads", "num_threads", type=int, help="CPU threads (-1: all)")
 @click.option("--overwrite", is_flag=True, help="map again, replacing OUTPUT's numbered models")
 @click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
 @click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
@@ -271,8 +331,7 @@ def reconstruct(
     from .reconstruct import reconstruct as run_reconstruct
     from .viz import recording
 
-    keys = {name: _RUN_FLAG_KEYS[name].removeprefix("reconstruct.") for name in flags}
-    values = {keys[name]: value for name, value in flags.items()}
+    values = pop_key_flags(flags, RECONSTRUCT_FLAGS) | {"num_threads": flags.pop("num_threads")}
     options = load_options(ReconstructOptions, "reconstruct", config, overrides, values)
     progress = not quiet and not as_json
     with recording(rerun, spawn=spawn, name="scnet-sfm reconstruct") as opened:
@@ -282,63 +341,30 @@ def reconstruct(
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 
+# `run`'s flags by RunOptions section.
+RUN_SECTIONS = {
+    "extraction": EXTRACTION_FLAGS,
+    "matching": MATCHING_FLAGS,
+    "verify": VERIFY_FLAGS,
+    "reconstruct": RECONSTRUCT_FLAGS,
+}
+
+
 @main.command("run")
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("workspace", type=click.Path(path_type=Path))
 @preset_options("run")
-@click.option("--camera-model", help="COLMAP camera model  [default: SIMPLE_RADIAL]")
-@click.option("--single-camera/--no-single-camera", default=None, help="one camera for all images")
-@click.option("--camera-params", help='known intrinsics, e.g. "1500,960,540,0" (f,cx,cy,k)')
-@click.option("--max-image-size", type=int, help="longest image side  [default: 3200]")
-@click.option("--max-num-features", type=int, help="SIFT features per image  [default: 8192]")
-@click.option(
-    "--matcher",
-    type=click.Choice(["exhaustive", "sequential"]),
-    help="pairs to match  [default: exhaustive]",
-)
-@click.option(
-    "--mutual-nn/--ratio-test",
-    default=None,
-    help="mutual nearest neighbours without the ratio test (SC-Net prunes)  [default: ratio]",
-)
-@click.option("--max-ratio", type=float, help="ratio test threshold  [default: 0.8]")
-@click.option("--max-num-matches", type=int, help="matches per pair  [default: 32768]")
-@click.option("--overlap", type=int, help="sequential: following images matched  [default: 10]")
-@click.option(
-    "--quadratic-overlap/--no-quadratic-overlap",
-    default=None,
-    help="sequential: also images 2, 4, 8, ... ahead  [default: on]",
-)
-@click.option(
-    "--weights", type=click.Path(path_type=Path), help="SC-Net weights  [default: shipped]"
-)
-@click.option("--batch-size", type=int, help="pairs per forward pass  [default: 16]")
-@click.option(
-    "--mode", type=click.Choice(["hybrid", "threshold"]), help="inlier rule  [default: hybrid]"
-)
-@click.option("--logit-threshold", type=float, help="inlier cut, threshold mode  [default: 0]")
-@click.option("--prune-threshold", type=float, help="keep cut, hybrid mode  [default: -2]")
-@click.option("--min-inliers", type=int, help="fewer inliers: no geometry  [default: 15]")
-@click.option("--max-error", type=float, help="RANSAC threshold in pixels  [default: 4]")
-@click.option("--max-chance", type=float, help="chance-consensus cut (1: off)  [default: 1e-10]")
-@click.option("--mapper", type=_MAPPER_CHOICE, help="mapper  [default: incremental]")
-@click.option(
-    "--multiple-models/--single-model", default=None, help="further models  [default: on]"
-)
-@click.option(
-    "--refine-intrinsics/--fix-intrinsics",
-    default=None,
-    help="refine focal length and distortion  [default: refine]",
-)
-@click.option("--seed", type=int, help="mapper random seed (-1: clock)  [default: 0]")
+@key_flags(EXTRACTION_FLAGS, "extraction")
+@key_flags(MATCHING_FLAGS, "matching")
+@key_flags(VERIFY_FLAGS, "verify")
+@click.option("--batch-size", type=int, help="pairs per SC-Net forward pass")
+@key_flags(RECONSTRUCT_FLAGS, "reconstruct")
 @click.option(
     "--device",
     type=_DEVICE_CHOICE,
-    help="extraction, matching and SC-Net; auto: CUDA where each library has it  [default: auto]",
+    help="extraction, matching and SC-Net; auto: CUDA where each library has it",
 )
-@click.option(
-    "--num-threads", type=int, help="CPU threads of extraction, matching, mapping  [default: -1]"
-)
+@click.option("--num-threads", type=int, help="CPU threads of extraction, matching, mapping")
 @click.option("--overwrite", is_flag=True, help="verify every pair again and map again")
 @click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
 @click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
@@ -353,7 +379,8 @@ def run_command(
 ) -> None:
     """Extract, match, verify with SC-Net and map the IMAGES folder inside WORKSPACE.
 
-    Every stage resumes: a re-run skips the work already done.
+    Every stage resumes: a re-run skips the work already done. Options: `scnet-sfm config run`
+    prints them with their defaults.
     """
     from .config import load_options
     from .pipeline import RunOptions, run
@@ -362,14 +389,15 @@ def run_command(
 
     as_json, quiet, overwrite = flags.pop("as_json"), flags.pop("quiet"), flags.pop("overwrite")
     device, num_threads = flags.pop("device"), flags.pop("num_threads")
-    batch_size = flags.pop("batch_size")
-    values = {_RUN_FLAG_KEYS[name]: value for name, value in flags.items()}
+    values = {}
+    for section, section_flags in RUN_SECTIONS.items():
+        values |= pop_key_flags(flags, section_flags, section)
     for section in ("extraction", "matching"):
         values[f"{section}.device"] = device
     for section in ("extraction", "matching", "reconstruct"):
         values[f"{section}.num_threads"] = num_threads
     options = load_options(RunOptions, "run", config, overrides, values)
-    verify_run = VerifyRun(**given(device=device, batch_size=batch_size))
+    verify_run = VerifyRun(**given(device=device, batch_size=flags.pop("batch_size")))
     with recording(rerun, spawn=spawn, name="scnet-sfm run") as opened:
         report = run(
             images,
@@ -384,26 +412,46 @@ def run_command(
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 
-# `run` flag -> RunOptions key (section.field); unset flags (None) keep the preset's value.
-_RUN_FLAG_KEYS = {
-    "camera_model": "extraction.camera_model",
-    "single_camera": "extraction.single_camera",
-    "camera_params": "extraction.camera_params",
-    "max_image_size": "extraction.max_image_size",
-    "max_num_features": "extraction.max_num_features",
-    "matcher": "matching.method",
-    "mutual_nn": "matching.mutual_nn",
-    "max_ratio": "matching.max_ratio",
-    "max_num_matches": "matching.max_num_matches",
-    "overlap": "matching.overlap",
-    "quadratic_overlap": "matching.quadratic_overlap",
-    **{name: f"verify.{key}" for name, key in _VERIFY_FLAG_KEYS.items()},
-    "mapper": "reconstruct.mapper",
-    "multiple_models": "reconstruct.multiple_models",
-    "refine_intrinsics": "reconstruct.refine_intrinsics",
-    "seed": "reconstruct.random_seed",
-    "num_threads": "reconstruct.num_threads",
+# Option classes by preset kind, for `scnet-sfm config` (module, class).
+_OPTION_CLASSES = {
+    "run": ("pipeline", "RunOptions"),
+    "verify": ("verify", "VerifyOptions"),
+    "reconstruct": ("reconstruct", "ReconstructOptions"),
+    "evaluate": ("evaluate", "EvaluateOptions"),
+    "data": ("data.rendered", "RenderOptions"),
+    "train": ("train", "TrainConfig"),
+    "model": ("model.scnet", "SCNetConfig"),
 }
+
+
+@main.command("config")
+@click.argument("kind", type=click.Choice(sorted(_OPTION_CLASSES)))
+@click.argument("preset", required=False)
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="override one option (dotted key, YAML value); repeatable",
+)
+@user_errors
+def config_command(kind: str, preset: str | None, overrides: tuple[str, ...]) -> None:
+    """Print the options of KIND, as a PRESET (name or YAML path) and --set make them.
+
+    Without PRESET: the defaults. The output is itself a valid YAML preset.
+    """
+    import importlib
+
+    import yaml
+
+    from .config import load_options, plain, presets
+
+    module, name = _OPTION_CLASSES[kind]
+    cls = getattr(importlib.import_module(f".{module}", __package__), name)
+    options = load_options(cls, kind, preset, overrides)
+    names = ", ".join(presets(kind)) or "none"
+    click.echo(f"# {kind} options{f' ({preset})' if preset else ' (defaults)'}; presets: {names}")
+    click.echo(yaml.safe_dump(plain(options), sort_keys=False).rstrip())
 
 
 @main.group()

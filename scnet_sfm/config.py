@@ -140,3 +140,17 @@ def set_dotted(values: dict[str, Any], key: str, value: Any) -> None:
         if not isinstance(node, dict):
             raise ConfigError(f"{key}: {parent} is not a mapping")
     node[leaf] = value
+
+
+def plain(options: Any) -> Any:
+    """Options (a dataclass, or what it holds) as plain data that safe YAML and JSON can hold:
+    dataclasses to dicts, tuples to lists, paths to strings, recursively."""
+    if dataclasses.is_dataclass(options) and not isinstance(options, type):
+        return {f.name: plain(getattr(options, f.name)) for f in dataclasses.fields(options)}
+    if isinstance(options, Path):
+        return str(options)
+    if isinstance(options, dict):
+        return {key: plain(value) for key, value in options.items()}
+    if isinstance(options, list | tuple):
+        return [plain(value) for value in options]
+    return options

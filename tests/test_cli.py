@@ -104,3 +104,14 @@ def test_the_wheel_ships_presets_and_weights(tmp_path):
     presets = {p.relative_to(root).as_posix() for p in (root / "configs").glob("*/*.yaml")}
     assert presets and {f"scnet_sfm/{p}" for p in presets} <= names
     assert "scnet_sfm/model/weights/scnet-small.safetensors" in names
+
+
+def test_config_prints_a_preset_that_loads_back(tmp_path):
+    result = CliRunner().invoke(main, ["config", "run", "loose", "--set", "matching.overlap=3"])
+    assert result.exit_code == 0, result.output
+    assert "presets: calibrated, default, global, loose, sequential" in result.output
+    saved = tmp_path / "mine.yaml"
+    saved.write_text(result.output)
+    again = CliRunner().invoke(main, ["config", "run", str(saved)])
+    assert again.output.splitlines()[1:] == result.output.splitlines()[1:]
+    assert "  mutual_nn: true\n" in result.output and "  overlap: 3\n" in result.output
