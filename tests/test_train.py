@@ -27,6 +27,7 @@ from scnet_sfm.data.dataset import (
     write_synthetic,
 )
 from scnet_sfm.data.synthetic import SyntheticDatasetOptions
+from scnet_sfm.epipolar import essential_from_pose, rotation_from_axis_angle
 from scnet_sfm.errors import ConfigError, DataError, WeightsError
 from scnet_sfm.model.scnet import SCNet
 from scnet_sfm.model.weights import read_metadata, save_weights
@@ -35,10 +36,10 @@ from scnet_sfm.train import (
     fit,
     format_scores,
     plot_training_curves,
-    pose_map,
     train,
     validate_weights,
 )
+from scnet_sfm.train.validation import pose_errors, summarize
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 
@@ -78,10 +79,33 @@ def test_schedule_scales_with_run_length():
     assert TrainConfig(regression_start_fraction=None).loss_config() == config.loss
 
 
-def test_pose_map_follows_oanet():
-    result = pose_map(np.array([1.0, 6.0, 12.0, 30.0]))
-    assert result["map5"] == pytest.approx(0.25)
-    assert result["map20"] == pytest.approx((0.25 + 0.5 + 0.75 + 0.75) / 4)
+def test_validation_summary_follows_oanet():
+    # Pairs: P 1 R 0.5, P 0.5 R 1, and one without predicted or true inliers (P = R = 0).
+    counts = np.array([[2, 2, 4], [2, 4, 2], [0, 0, 0]])
+    scores = summarize(counts, [1.0, 6.0, 12.0], loss=0.5)
+    assert (scores["precision"], scores["recall"]) == pytest.approx((0.5, 0.5))
+    assert scores["f1"] == pytest.approx(0.5)  # F of the means, not the mean per-pair F (4/9)
+    assert scores["map5"] == pytest.approx(1 / 3)
+    assert scores["map20"] == pytest.approx((1 / 3 + 2 / 3 + 1 + 1) / 4)
+    assert scores["median_pose_error_deg"] == 6.0
+
+
+def test_pose_errors_of_recovered_poses():
+    rng = np.random.default_rng(0)
+    rotation = rotation_from_axis_angle(np.radians([2.0, -5.0, 1.0]))
+    translation = np.array([1.0, 0.2, 0.1]) / np.linalg.norm([1.0, 0.2, 0.1])
+    points = np.column_stack([rng.uniform(-1, 1, (50, 2)), rng.uniform(4, 8, 50)])
+    x1 = points[:, :2] / points[:, 2:]
+    moved = points @ rotation.T + translation
+    corr = np.hstack([x1, moved[:, :2] / moved[:, 2:]])
+    essential = essential_from_pose(rotation, translation)
+    inliers = np.ones(50, bool)
+    errors = pose_errors(essential, corr, inliers, rotation, translation)
+    assert errors == pytest.approx((0.0, 0.0), abs=1e-4)
+    tilted = rotation_from_axis_angle(np.radians([0.0, 3.0, 0.0])) @ rotation
+    assert pose_errors(essential, corr, inliers, tilted, translation)[0] == pytest.approx(3.0)
+    four = np.arange(50) < 4  # below the five-point minimum: a failure
+    assert pose_errors(essential, corr, four, rotation, translation) == (180.0, 90.0)
 
 
 # --------------------------------------------------------------------------------------------
