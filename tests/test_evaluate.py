@@ -105,7 +105,7 @@ def test_pair_scores_f_score_and_bad_pairs():
     assert (scores.pairs, scores.overlap_pairs, scores.verified_pairs) == (3, 2, 2)
     assert scores.bad_pairs == 1  # non-overlapping pairs still count when verified
     # 1 for the good pair, 0 for the rejected one
-    assert scores.f_score == pytest.approx(0.5)
+    assert scores.mean_pair_f_score == pytest.approx(0.5)
     assert scores.auc[5.0] == pytest.approx(50.0)  # percent
     assert scores.map[5.0] == pytest.approx(50.0)
     assert math.isinf(rejected.pose_error)
@@ -119,12 +119,12 @@ def test_mean_pair_f_differs_from_the_f_of_means():
     high_recall = ev.PairPrediction("a", "c", 100, 10, True, 20, 10)
     scores = ev.score_predictions([high_precision, high_recall], ev.EvaluateOptions())
     assert (scores.precision, scores.recall) == pytest.approx((0.75, 0.75))
-    assert scores.f_score == pytest.approx(2 / 3)
+    assert scores.mean_pair_f_score == pytest.approx(2 / 3)
 
 
 def test_no_overlapping_pair_scores_zero():
     scores = ev.score_predictions([], ev.EvaluateOptions())
-    assert scores.f_score == scores.precision == 0.0
+    assert scores.mean_pair_f_score == scores.precision == 0.0
     assert scores.auc[5.0] == scores.map[20.0] == 0.0
     assert math.isinf(scores.median_pose_error)
 

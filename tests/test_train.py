@@ -39,6 +39,7 @@ from scnet_sfm.train import (
     train,
     validate_weights,
 )
+from scnet_sfm.train.checkpoints import metrics_row
 from scnet_sfm.train.validation import pose_errors, summarize
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
@@ -84,7 +85,9 @@ def test_validation_summary_follows_oanet():
     counts = np.array([[2, 2, 4], [2, 4, 2], [0, 0, 0]])
     scores = summarize(counts, [1.0, 6.0, 12.0], loss=0.5)
     assert (scores["precision"], scores["recall"]) == pytest.approx((0.5, 0.5))
-    assert scores["f1"] == pytest.approx(0.5)  # F of the means, not the mean per-pair F (4/9)
+    assert scores["f_score_of_means"] == pytest.approx(
+        0.5
+    )  # F of the means, not the mean per-pair F (4/9)
     assert scores["map5"] == pytest.approx(1 / 3)
     assert scores["map20"] == pytest.approx((1 / 3 + 2 / 3 + 1 + 1) / 4)
     assert scores["median_pose_error_deg"] == 6.0
@@ -212,7 +215,15 @@ def test_training_writes_checkpoints_metrics_config_and_resumes(tmp_path):
     assert TrainConfig.from_yaml(straight / "config.yaml") == config
     rows = [json.loads(line) for line in (straight / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4]
-    assert {"f1", "precision", "recall", "map5", "map20", "val_loss", "train_loss"} <= set(rows[0])
+    assert {
+        "f_score_of_means",
+        "precision",
+        "recall",
+        "map5",
+        "map20",
+        "val_loss",
+        "train_loss",
+    } <= set(rows[0])
     assert sorted(p.name for p in (straight / "checkpoints").iterdir()) == [
         "step_0000002.pt",
         "step_0000002.safetensors",
@@ -221,7 +232,7 @@ def test_training_writes_checkpoints_metrics_config_and_resumes(tmp_path):
     ]
     metadata = read_metadata(weights)
     assert metadata["steps"] == "4"
-    assert "val_f1" in metadata
+    assert "val_f_score_of_means" in metadata
     assert "wall_time_s" in metadata
 
     # A run interrupted after validating step 4 but before its checkpoint was complete.
@@ -267,13 +278,24 @@ def test_validate_weights_reproduces_the_runs_final_validation_and_curves_plot(t
     final = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
     data = {**tiny_config().to_dict()["data"], "val": str(tmp_path / "run" / "data" / "val.h5")}
     scores = validate_weights(tiny_config(data=data), weights)
-    for key in ("val_loss", "precision", "recall", "f1", "map5", "map20"):
+    for key in ("val_loss", "precision", "recall", "f_score_of_means", "map5", "map20"):
         assert scores[key] == pytest.approx(final[key], abs=1e-6), key
     figure = plot_training_curves(
         tmp_path / "run" / "metrics.jsonl", scores, tmp_path / "curve.png", "generated"
     )
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "F 0." in format_scores(scores) or "F 1." in format_scores(scores)
+    assert "F of means 0." in format_scores(scores) or "F of means 1." in format_scores(scores)
+
+
+def test_a_resumed_run_from_before_the_f_score_rename_still_plots(tmp_path):
+    scores = {"val_loss": 1.0, "precision": 0.5, "recall": 0.4, "map5": 0.0, "map20": 0.1}
+    old = {"step": 2, "train_loss": 1.0, **scores, "f1": 0.44}  # the key of earlier versions
+    new = {"step": 4, "train_loss": 1.0, **scores, "f_score_of_means": 0.44}
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text(f"{json.dumps(old)}\n{json.dumps(new)}\n")
+    assert metrics_row(json.dumps(old)) == new | {"step": 2}
+    figure = plot_training_curves(metrics, new, tmp_path / "curve.png", "generated")
+    assert figure.stat().st_size > 0
 
 
 def free_port() -> int:

@@ -117,7 +117,8 @@ class PairScores:
         auc: AUC@T in percent, by threshold.
         map: mAP@T in percent, by threshold.
         precision, recall: means of the per-pair values over the overlapping pairs.
-        f_score: mean of the per-pair F over the overlapping pairs (``mean_pair_f_score``).
+        mean_pair_f_score: mean of the per-pair F over the overlapping pairs (not the F of
+            the mean precision and recall).
         bad_pairs: verified pairs whose inlier precision is below ``bad_precision``.
         median_pose_error: degrees, over the overlapping pairs (inf if most have none).
     """
@@ -129,7 +130,7 @@ class PairScores:
     map: dict[float, float]
     precision: float
     recall: float
-    f_score: float
+    mean_pair_f_score: float
     bad_pairs: int
     median_pose_error: float
 
@@ -151,7 +152,7 @@ def score_predictions(
         ),
         precision=mean_over_pairs(precision),
         recall=mean_over_pairs(recall),
-        f_score=mean_pair_f_score(precision, recall),
+        mean_pair_f_score=mean_pair_f_score(precision, recall),
         bad_pairs=sum(p.verified and p.precision < options.bad_precision for p in predictions),
         median_pose_error=median_pose_error(errors),
     )
@@ -194,7 +195,7 @@ class Evaluation:
             + ", ".join(f"@{t:g}: {v:.1f}" for t, v in s.map.items())
             + f"; median error {s.median_pose_error:.2f} deg",
             f"inliers (means over pairs): precision {s.precision:.3f}, recall {s.recall:.3f}, "
-            f"per-pair F {s.f_score:.3f}",
+            f"per-pair F {s.mean_pair_f_score:.3f}",
         ]
         if self.reconstruction:
             r = self.reconstruction

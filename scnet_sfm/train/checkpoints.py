@@ -25,6 +25,8 @@ from ..model.scnet import SCNet
 from ..model.weights import load_weights, save_weights
 from .config import TrainConfig, describe_data
 
+_LEGACY_KEYS = {"f1": "f_score_of_means"}  # validation keys of earlier versions
+
 
 @dataclass(frozen=True)
 class RunPaths:
@@ -127,11 +129,17 @@ def drop_metrics_after(paths: RunPaths, step: int) -> None:
         paths.metrics.write_text("".join(kept))
 
 
+def metrics_row(line: str) -> dict:
+    """One metrics.jsonl row, with the keys of runs written before today's names renamed (so
+    that a resumed old run still plots)."""
+    return {_LEGACY_KEYS.get(key, key): value for key, value in json.loads(line).items()}
+
+
 def last_metrics(paths: RunPaths) -> dict:
     if not paths.metrics.is_file():
         return {}
     lines = paths.metrics.read_text().splitlines()
-    return json.loads(lines[-1]) if lines else {}
+    return metrics_row(lines[-1]) if lines else {}
 
 
 def write_final_weights(paths, config, model, runtime, elapsed: float, metrics: dict) -> Path:
@@ -144,7 +152,7 @@ def write_final_weights(paths, config, model, runtime, elapsed: float, metrics: 
         "data": describe_data(config),
         "train_config": json.dumps(config.to_dict()),
     }
-    for key in ("precision", "recall", "f1", "map5", "map10", "map20"):
+    for key in ("precision", "recall", "f_score_of_means", "map5", "map10", "map20"):
         if key in metrics:
             metadata[f"val_{key}"] = round(metrics[key], 4)
     return save_weights(model, paths.weights, metadata=metadata)

@@ -155,7 +155,9 @@ class TrainingLoop:
                 progress.update()
                 if step % config.val_interval == 0 or step == config.steps:
                     metrics = self.validate_and_checkpoint(validation, step) or metrics
-                    progress.set_postfix(f1=f"{metrics.get('f1', 0):.3f}", refresh=False)
+                    progress.set_postfix(
+                        F=f"{metrics.get('f_score_of_means', 0):.3f}", refresh=False
+                    )
                 if step >= config.steps:
                     break
         progress.close()

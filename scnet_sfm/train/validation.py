@@ -1,9 +1,9 @@
 """Validation of SC-Net on the held-apart split, every ``val_interval`` steps and at the end.
 
 - precision, recall: per pair, of ``logits > 0`` against the labels ``distance < 1e-4``
-  (a pair with no predicted or no true inlier counts 0), averaged over pairs; ``f1`` is the F
-  of those two averages (``metrics.f_score_of_means``), not the mean of per-pair F that
-  ``scnet_sfm.evaluate`` reports.
+  (a pair with no predicted or no true inlier counts 0), averaged over pairs;
+  ``f_score_of_means`` is the F of those two averages (``metrics.f_score_of_means``), not the
+  mean of per-pair F that ``scnet_sfm.evaluate`` reports.
 - pose (OANet's protocol): the model's weighted 8-point E, decomposed by ``cv2.recoverPose``
   on the correspondences with ``logits > 0`` (fewer than 5 is a failure: 180 and 90 degrees);
   the error is ``metrics.pose_error`` of ``epipolar.relative_pose_errors``. ``map5`` to
@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -34,6 +33,7 @@ from ..metrics import (
 from ..model.loss import scnet_loss
 from ..model.scnet import SCNet
 from ..model.weights import load_weights
+from .checkpoints import metrics_row
 from .config import TrainConfig
 from .data import val_loader
 from .runtime import Runtime, autocast_for, start_runtime, stop_runtime
@@ -97,7 +97,7 @@ def summarize(counts: np.ndarray, errors, loss: float) -> dict:
         "val_loss": float(loss),
         "precision": mean_over_pairs(precision),
         "recall": mean_over_pairs(recall),
-        "f1": f_score_of_means(precision, recall),
+        "f_score_of_means": f_score_of_means(precision, recall),
         **{f"map{t}": value for t, value in zip(POSE_THRESHOLDS_DEG, maps, strict=True)},
         "median_pose_error_deg": median_pose_error(errors),
     }
@@ -119,7 +119,8 @@ def format_scores(row: dict) -> str:
     """The validation scores of a metrics row, on one line."""
     return (
         f"val loss {row['val_loss']:.4f}, P {row['precision']:.3f} R {row['recall']:.3f} "
-        f"F {row['f1']:.3f}, mAP@5 {row['map5']:.3f} mAP@20 {row['map20']:.3f}"
+        f"F of means {row['f_score_of_means']:.3f}, "
+        f"mAP@5 {row['map5']:.3f} mAP@20 {row['map20']:.3f}"
     )
 
 
@@ -129,7 +130,7 @@ def plot_training_curves(metrics: Path, initial: dict, path: Path, val_label: st
     from matplotlib.figure import Figure
 
     lines = Path(metrics).read_text().splitlines()
-    rows = [{"step": 0, **initial}] + [json.loads(line) for line in lines]
+    rows = [{"step": 0, **initial}] + [metrics_row(line) for line in lines]
     steps = [row["step"] for row in rows]
     figure = Figure(figsize=(10, 4), layout="constrained")
     loss, scores = figure.subplots(1, 2)
@@ -137,7 +138,7 @@ def plot_training_curves(metrics: Path, initial: dict, path: Path, val_label: st
     loss.plot([r["step"] for r in trained], [r["train_loss"] for r in trained], label="train")
     loss.plot(steps, [row["val_loss"] for row in rows], "o-", label=f"val ({val_label})")
     loss.set(xlabel="step", ylabel="loss")
-    for key in ("precision", "recall", "f1", "map5", "map20"):
+    for key in ("precision", "recall", "f_score_of_means", "map5", "map20"):
         scores.plot(steps, [row[key] for row in rows], "o-", label=key)
     scores.set(xlabel="step", ylabel=f"validation ({val_label})", ylim=(0, 1))
     for axes in (loss, scores):
