@@ -17,7 +17,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..config import apply_overrides, from_mapping, load_yaml
+from ..config import apply_overrides, from_mapping, load_yaml, plain
 from ..data.synthetic import SyntheticDatasetOptions
 from ..errors import ConfigError
 from ..model.loss import LossConfig
@@ -144,7 +144,7 @@ class TrainConfig:
         return cls.from_dict(apply_overrides(load_yaml(path), overrides or []))
 
     def to_dict(self) -> dict:
-        return _plain_data(dataclasses.asdict(self))
+        return plain(self)
 
     def model_config(self) -> SCNetConfig:
         return SCNetConfig.preset(self.model) if isinstance(self.model, str) else self.model
@@ -163,18 +163,6 @@ class TrainConfig:
         return self.lr + (self.lr_final - self.lr) * progress
 
 
-def _plain_data(value):
-    """Tuples to lists and paths to strings, recursively, so safe YAML and JSON can hold the
-    config."""
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, dict):
-        return {k: _plain_data(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain_data(v) for v in value]
-    return value
-
-
 def describe_data(config: TrainConfig) -> str:
     """What a run trains and validates on, for its weights' metadata."""
     data = config.data
@@ -185,7 +173,7 @@ def describe_data(config: TrainConfig) -> str:
         {
             "train": data.train,
             "val": data.val,
-            "synthetic": _plain_data(dataclasses.asdict(synthetic)),
+            "synthetic": plain(synthetic),
             "seed": config.seed,
         }
     )
