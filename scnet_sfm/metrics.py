@@ -6,9 +6,11 @@ in degrees; an infinite error is a failed pose and counts in every denominator.
 Two different F-scores are in use, and each function says which it computes:
 
 - ``f_score_of_means``: F of the mean precision and the mean recall over pairs (training's
-  validation F, as OANet reports it);
-- ``mean_pair_f_score``: the mean over pairs of each pair's F (``evaluate``'s F, as the
-  benchmark tables report it). A pair with a good precision but no recall weighs less here.
+  validation F);
+- ``mean_pair_f_score``: the mean over pairs of each pair's F (``evaluate``'s F, the one of the
+  benchmark tables). F is concave, so this is never above the F of means, and far below it
+  when pairs trade precision against recall: a pair with only precision and one with only
+  recall score 0 here, 0.5 there.
 """
 
 from __future__ import annotations
@@ -81,8 +83,7 @@ def precision_recall(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def f_score(precision, recall):
     """2PR / (P + R), elementwise; 0 where P + R is 0."""
     precision, recall = np.asarray(precision, np.float64), np.asarray(recall, np.float64)
-    total = precision + recall
-    scores = _ratio(2 * precision * recall, total)
+    scores = _ratio(2 * precision * recall, precision + recall)
     return float(scores) if scores.ndim == 0 else scores
 
 
