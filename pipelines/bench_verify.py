@@ -3,8 +3,9 @@
     python pipelines/bench_verify.py [--pairs 1000] [--memory-pairs 1000,10000] [--out DIR]
 
 Makes raw-match databases with pycolmap's synthesizer (exhaustive pairs, 30 % outlier matches),
-then, on CPU, times pycolmap.geometric_verification and verify_database on copies of the same
-database, for the ``small`` and ``paper`` presets (the shipped weights for ``small`` when the
+then, on CPU, times the ``colmap`` baseline (pycolmap's geometric_verification with the
+estimation options verify uses, ``scnet_sfm.baselines``) and verify_database on copies of the
+same database, for the ``small`` and ``paper`` presets (the shipped weights for ``small`` when the
 package has them, else a randomly initialized model: the network's cost does not depend on its
 weights). Peak RSS is measured in a fresh subprocess per run, so it is that run's own.
 """
@@ -23,10 +24,14 @@ import click
 import pycolmap
 import torch
 
+from scnet_sfm import baselines
 from scnet_sfm.colmap import fresh_copy
 from scnet_sfm.model import SCNet, SCNetConfig
 from scnet_sfm.model.weights import default_weights_path, load_weights, save_weights
-from scnet_sfm.verify import VerifyOptions, verify_database
+from scnet_sfm.two_view import GeometryOptions
+from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
+
+ALL_THREADS = -1  # pycolmap's "every core", as VerifyRun's default num_threads gives verify
 
 
 def images_for_pairs(pairs: int) -> int:
@@ -71,12 +76,13 @@ def run_method(method: str, database: Path, weights: str | None) -> dict:
     """One timed run in this process (called in a subprocess by ``measure``)."""
     start = time.perf_counter()
     if method == "colmap":
-        pycolmap.geometric_verification(database)
+        baselines.colmap_verification(database, GeometryOptions(), ALL_THREADS)
         pairs = None
     else:
         report = verify_database(
             database,
-            VerifyOptions(weights=Path(weights), device="cpu", backup=False, progress=False),
+            VerifyOptions(weights=Path(weights)),
+            VerifyRun(device="cpu", backup=False, progress=False),
         )
         pairs = report.pairs_verified + report.pairs_rejected
     return {

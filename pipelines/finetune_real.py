@@ -36,25 +36,25 @@ from __future__ import annotations
 import dataclasses
 import json
 import zlib  # noqa: F401  (before pycolmap; see scnet_sfm/__init__.py)
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import chain
 from pathlib import Path
 
 import click
 
-from scnet_sfm import baselines, colmap
+from scnet_sfm import baselines
 from scnet_sfm.data.dataset import PairDataset, PairRecord, synthetic_records, write_pairs
 from scnet_sfm.data.from_colmap import ExportOptions, export_colmap_pairs
-from scnet_sfm.errors import ConfigError, DataError, MappingError, WeightsError
+from scnet_sfm.errors import ConfigError, DatabaseError, MappingError, ScnetError
 from scnet_sfm.extract import ExtractionOptions, extract_features, list_images
-from scnet_sfm.match import MatchingOptions, match_features
+from scnet_sfm.match import MatchingOptions
 from scnet_sfm.reconstruct import ReconstructOptions, reconstruct
 from scnet_sfm.train import (
     TrainConfig,
+    fit,
     format_scores,
     plot_training_curves,
-    train,
     validate_weights,
 )
 from scnet_sfm.two_view import GeometryOptions
@@ -122,25 +122,10 @@ def landmark_scenes(folder: Path, links: Path, min_images: int) -> list[Scene]:
     return scenes
 
 
-def build_once(path: Path, make: Callable[[Path], None]) -> Path:
-    """Make a database under a temporary name, so that a killed run never keeps half of one."""
-    if not path.exists():
-        partial = path.with_name(f"{path.name}.partial")
-        partial.unlink(missing_ok=True)
-        make(partial)
-        partial.replace(path)
-    return path
-
-
-def matched_copy(features: Path, path: Path, matching: MatchingOptions) -> None:
-    colmap.copy_database(features, path)
-    match_features(path, matching, progress=False)
-
-
 def colmap_verified_copy(features: Path, path: Path, threads: int) -> None:
     """COLMAP's default chain: ratio-test matching, then its geometric verification."""
-    matched_copy(features, path, MatchingOptions(device="cpu", num_threads=threads))
-    baselines.colmap_verification(path, GeometryOptions().to_pycolmap(), threads)
+    baselines.matched_copy(features, path, MatchingOptions(device="cpu", num_threads=threads))
+    baselines.colmap_verification(path, GeometryOptions(), threads)
 
 
 def pseudo_ground_truth(scene: Scene, root: Path, threads: int, max_pairs: int | None):
@@ -151,16 +136,21 @@ def pseudo_ground_truth(scene: Scene, root: Path, threads: int, max_pairs: int |
         single_camera=scene.single_camera, device="cpu", num_threads=threads
     )
     extract_features(features, scene.images, extraction, progress=False)
-    colmap_db = build_once(root / "colmap.db", lambda p: colmap_verified_copy(features, p, threads))
+    colmap_db = baselines.build_once(
+        root / "colmap.db", lambda p: colmap_verified_copy(features, p, threads)
+    )
     mapped = reconstruct(
         colmap_db,
         scene.images,
         root / "sparse",
-        ReconstructOptions(num_threads=threads, progress=False),
+        ReconstructOptions(num_threads=threads),
+        progress=False,
     )
     model = max(mapped.models, key=lambda m: m.registered_images)
     raw_matching = MatchingOptions(mutual_nn=True, device="cpu", num_threads=threads)
-    raw = build_once(root / "raw.db", lambda p: matched_copy(features, p, raw_matching))
+    raw = baselines.build_once(
+        root / "raw.db", lambda p: baselines.matched_copy(features, p, raw_matching)
+    )
     pairs = root / "pairs.h5"
     export = export_colmap_pairs(
         raw,
@@ -289,7 +279,7 @@ def main(
                 report, files[scene.name] = pseudo_ground_truth(
                     scene, out / "scenes" / scene.name, threads, max_pairs
                 )
-            except (MappingError, colmap.DatabaseError) as error:
+            except (MappingError, DatabaseError) as error:
                 if scene.name == val_scene:
                     raise
                 click.echo(f"skipping {scene.name}: no pseudo ground truth ({error})", err=True)
@@ -303,11 +293,12 @@ def main(
         data = dataclasses.replace(config.data, train=str(mix), val=str(files[val_scene]))
         config = dataclasses.replace(config, data=data)
         initial = validate_weights(config, config.init_weights)
-        weights = train(config, out / "train", resume=resume)
-    except (ConfigError, DataError, WeightsError, MappingError, colmap.DatabaseError) as error:
+        result = fit(config, out / "train", resume=resume)
+        weights = result.weights_path
+    except ScnetError as error:
         raise click.ClickException(str(error)) from None
     metrics = out / "train" / "metrics.jsonl"
-    final = json.loads(metrics.read_text().splitlines()[-1])
+    final = result.metrics  # the last validation
     figure = plot_training_curves(
         metrics, initial, out / "training_curve.png", "held-apart real scene"
     )

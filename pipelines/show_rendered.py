@@ -1,7 +1,7 @@
-"""Draw rendered training scenes and one labelled pair (the README's figure).
+"""Draw rendered training scenes and one labelled pair (the figure of docs/training.md).
 
     python pipelines/show_rendered.py docs/images/rendered.jpg \
-        --textures ../shared/data/sacre_coeur/images --textures ...
+        --textures TEXTURES_DIR --textures ...
 
 Top rows: the views of ``--scenes`` scenes (one row each). Bottom: one pair's SIFT matches,
 green where the label is inlier (epipolar distance < 1e-4), red where the exact

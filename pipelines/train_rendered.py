@@ -2,7 +2,7 @@
 
     nice -n 5 python pipelines/train_rendered.py configs/train/rendered.yaml \
         --out outputs/train_rendered --data-dir outputs/rendered \
-        --textures ../shared/data/sacre_coeur/images --textures ... \
+        --textures TEXTURES_DIR --textures ... \
         --install scnet_sfm/model/weights/scnet-small.safetensors
 
 1. ``DATA_DIR/val.h5`` and ``DATA_DIR/train.h5``: ``--val-scenes`` and ``--train-scenes``
@@ -32,13 +32,13 @@ import click
 
 from scnet_sfm.data.dataset import concatenate_pairs, read_file_attrs, synthetic_file
 from scnet_sfm.data.rendered import RenderOptions, write_rendered
-from scnet_sfm.errors import ConfigError, DataError, WeightsError
+from scnet_sfm.errors import ConfigError, DataError, ScnetError
 from scnet_sfm.model.weights import load_weights
 from scnet_sfm.train import (
     TrainConfig,
+    fit,
     format_scores,
     plot_training_curves,
-    train,
     validate_weights,
 )
 
@@ -138,14 +138,15 @@ def main(
         data = dataclasses.replace(config.data, train=str(train_file), val=str(files["val"]))
         config = dataclasses.replace(config, data=data)
         initial = validate_weights(config, config.init_weights)
-        weights = train(config, out / "train", resume=resume)
+        result = fit(config, out / "train", resume=resume)
+        weights = result.weights_path
         if install is not None:
             load_weights(weights)  # never install a file the package could not load
             shutil.copyfile(weights, install)
-    except (ConfigError, DataError, WeightsError) as error:
+    except ScnetError as error:
         raise click.ClickException(str(error)) from None
     metrics = out / "train" / "metrics.jsonl"
-    final = json.loads(metrics.read_text().splitlines()[-1])
+    final = result.metrics  # the last validation
     figure = plot_training_curves(metrics, initial, out / "training_curve.png", "rendered scenes")
     report = {"initial_validation": initial, "final_validation": final, "weights": str(weights)}
     (out / "report.json").write_text(json.dumps(report, indent=1))

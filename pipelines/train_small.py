@@ -5,7 +5,7 @@
         --install scnet_sfm/model/weights/scnet-small.safetensors
 
 The shipped weights are stage 1 alone (``small_synthetic.yaml``); the stage-2 configs are
-candidates measured in the README's model card.
+candidates measured in the model card (docs/training.md).
 
 Stage i trains into ``OUTPUT_DIR/<i>-<config name>``; every stage after the first starts from
 the final weights of the stage before it (its ``init_weights`` is replaced by them), so the
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import click
 
-from scnet_sfm.errors import ConfigError, DataError, WeightsError
+from scnet_sfm.errors import ScnetError
 from scnet_sfm.model.weights import load_weights, read_metadata
 from scnet_sfm.train import TrainConfig, train
 
@@ -63,11 +63,13 @@ def main(output_dir, config_paths, resume, install, overrides) -> None:
             load_weights(weights)  # never install a file the package could not load
             install.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(weights, install)
-    except (ConfigError, DataError, WeightsError) as error:
+    except ScnetError as error:
         raise click.ClickException(str(error)) from None
     metadata = read_metadata(weights)
     summary = {
-        k: metadata[k] for k in ("steps", "wall_time_s", "val_f1", "val_map20") if k in metadata
+        k: metadata[k]
+        for k in ("steps", "wall_time_s", "val_f_score_of_means", "val_map20")
+        if k in metadata
     }
     click.echo(f"weights: {weights} {summary}" + (f", installed to {install}" if install else ""))
 

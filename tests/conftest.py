@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,15 +9,6 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
-
-
-def load_pipeline(name: str):
-    """A script of pipelines/ as a module (the folder is not a package)."""
-    path = Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,6 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import load_pipeline
 
 from scnet_sfm import colmap
 from scnet_sfm import evaluate as ev
@@ -385,91 +384,3 @@ def test_cli_evaluate_sweeps_logits_with_weights(scene, random_weights, tmp_path
     assert result.exit_code == 0, result.output
     assert "SC-Net logit sweep: best mean per-pair F" in result.output
     assert (tmp_path / "f_score_vs_threshold.png").is_file()
-
-
-# --------------------------------------------------------------------------- benchmark pipeline
-
-
-@pytest.fixture(scope="module")
-def benchmark():
-    return load_pipeline("benchmark_strecha")
-
-
-def test_benchmark_methods_write_evaluable_geometries(benchmark, scene, random_weights, tmp_path):
-    options = benchmark.BenchmarkOptions(tmp_path, random_weights, device="cpu")
-    gt = ev.load_ground_truth(scene["model"])
-    logits: dict = {}
-    rows = []
-    for name, verify in benchmark.methods(options, logits).items():
-        path = tmp_path / f"{name}.db"
-        colmap.copy_database(scene["db"], path)
-        with ColmapDatabase(path) as db:  # start from no geometry, like a raw database
-            db.write_geometries([(p.image_id1, p.image_id2, None) for p in db.raw_pairs()])
-        verify(path)
-        scores = ev.evaluate_database(path, gt).pairs
-        rows.append(benchmark.MethodResult("synthetic", "raw", name, 1.0, 2.0, scores, None))
-        if name.startswith(("magsac", "colmap")):
-            assert scores.verified_pairs == 15 and scores.precision > 0.95, name
-    with colmap.open_read_only(scene["db"]) as reader:
-        truths = ev.label_pairs(reader, gt, ev.EvaluateOptions())
-    assert set(logits) == set(truths)  # the hybrid run kept every pair's logits
-    assert len(ev.sweep_logit_threshold(truths, logits).mean_pair_f_score) == 41
-    text = benchmark.table(rows, "header")
-    assert text.count("\n| synthetic | raw |") == 6
-
-
-def test_benchmark_without_weights_skips_scnet_with_a_message(benchmark, monkeypatch, capsys):
-    monkeypatch.setattr(benchmark, "default_weights_path", lambda: None)
-    assert benchmark.resolve_weights(None) is None
-    assert "skipping the scnet-sfm verify methods" in capsys.readouterr().err
-    options = benchmark.BenchmarkOptions(Path("unused"), None)
-    assert list(benchmark.methods(options, {})) == [
-        "colmap",
-        "colmap+chance",
-        "magsac-F",
-        "magsac-E",
-    ]
-
-
-def test_benchmark_replaces_the_readme_table(benchmark, tmp_path):
-    readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{benchmark.README_START}\nold\n{benchmark.README_END}\nrest\n")
-    benchmark.replace_readme_table(readme, "| new |")
-    assert readme.read_text() == (
-        f"intro\n{benchmark.README_START}\n| new |\n{benchmark.README_END}\nrest\n"
-    )
-
-
-def test_compare_weights_scores_colmap_and_each_weights_on_both_variants(
-    scene, random_weights, tiny_weights, tmp_path
-):
-    folder = tmp_path / "scenes" / "synthetic"
-    (folder / "sparse").mkdir(parents=True)
-    shutil.copytree(scene["model"], folder / "sparse" / "0")
-    for name in ("raw.db", "colmap.db"):
-        colmap.copy_database(scene["db"], folder / name)
-    with ColmapDatabase(folder / "raw.db") as db:  # raw matches only, as pipelines build it
-        db.write_geometries([(p.image_id1, p.image_id2, None) for p in db.raw_pairs()])
-    compare = load_pipeline("compare_weights")
-    output = tmp_path / "table.md"
-    args = [str(folder), "--weights", str(random_weights), "--weights", str(tiny_weights)]
-    args += ["--work", str(tmp_path / "work"), "--output", str(output), "--device", "cpu"]
-    result = CliRunner().invoke(compare.main, [*args, "--seed", "0", "--seed", "1"])
-    assert result.exit_code == 0, result.output
-    text = output.read_text()
-    rows = [line for line in text.splitlines() if line.startswith("| synthetic")]
-    methods = ["colmap", random_weights.stem, tiny_weights.stem]
-    assert [row.split(" | ")[1:4] for row in rows] == [
-        [variant, method, seed]
-        for seed in ("0", "1")
-        for variant in ("mnn", "ratio")
-        for method in methods
-    ]
-    colmap_rows = [row for row in rows if row.split(" | ")[2] == "colmap"]
-    assert all("| 15 (15) | 15 | 0 |" in row for row in colmap_rows)  # verified all, none bad
-    means = [line.split(" | ") for line in text.splitlines() if line.startswith("| colmap |")]
-    assert len(means) == 1 and float(means[0][1]) > 0 and means[0][3] == "0 |"
-
-    (folder / "raw.db").unlink()
-    missing = CliRunner().invoke(compare.main, args)
-    assert missing.exit_code == 1 and "raw.db not found" in missing.output

@@ -12,8 +12,6 @@ import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
-from click.testing import CliRunner
-from conftest import load_pipeline
 from safetensors.torch import load_file
 
 from scnet_sfm.data.dataset import (
@@ -343,27 +341,3 @@ def test_ddp_error_on_rank_zero_reaches_every_rank(tmp_path):
     mp.spawn(ddp_error_worker, args=(2, free_port(), config, str(tmp_path)), nprocs=2, join=True)
     assert "already holds a run" in (tmp_path / "rank0.error").read_text()
     assert "rank 0 could not prepare" in (tmp_path / "rank1.error").read_text()
-
-
-def test_staged_pipeline_starts_each_stage_from_the_one_before_and_installs(tmp_path):
-    pipeline = load_pipeline("train_small")
-    stage1 = tmp_path / "tiny_first.yaml"
-    stage1.write_text((CONFIGS / "tiny_test.yaml").read_text())
-    # A second stage whose own init_weights is a file that does not exist: the chain must
-    # replace it with stage 1's weights, or training would fail.
-    stage2 = tmp_path / "tiny_second.yaml"
-    stage2.write_text(stage1.read_text() + f"init_weights: {tmp_path / 'missing.safetensors'}\n")
-    installed = tmp_path / "package" / "shipped.safetensors"
-    args = [str(tmp_path / "out"), str(stage1), str(stage2), "--install", str(installed)]
-    result = CliRunner().invoke(pipeline.main, args)
-    assert result.exit_code == 0, result.output
-
-    first = tmp_path / "out" / "1-tiny_first" / "weights.safetensors"
-    second = tmp_path / "out" / "2-tiny_second"
-    saved = TrainConfig.from_yaml(second / "config.yaml")
-    assert Path(saved.init_weights) == first
-    assert installed.read_bytes() == (second / "weights.safetensors").read_bytes()
-    # Resuming a finished chain trains nothing more and installs the same weights.
-    again = CliRunner().invoke(pipeline.main, [*args, "--resume"])
-    assert again.exit_code == 0, again.output
-    assert installed.read_bytes() == (second / "weights.safetensors").read_bytes()

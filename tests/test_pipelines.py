@@ -1,0 +1,73 @@
+"""The pipeline scripts as a user runs them: in a subprocess, never imported (pipelines/ is not a
+package; what they do is tested on the library functions they drive, tests/test_baselines.py)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from scnet_sfm.train import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+PIPELINES = sorted(path.name for path in (ROOT / "pipelines").glob("*.py"))
+CONFIGS = ROOT / "configs" / "train"
+
+
+def run_pipeline(name: str, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    command = [sys.executable, str(ROOT / "pipelines" / name), *args]
+    return subprocess.run(command, capture_output=True, text=True, env=env, cwd=ROOT)
+
+
+@pytest.mark.parametrize("name", PIPELINES)
+def test_every_pipeline_imports_and_shows_its_usage(name):
+    result = run_pipeline(name, "--help")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith(f"Usage: {name}")
+
+
+def test_no_pipeline_usage_names_a_machine_path():
+    for name in PIPELINES:
+        text = (ROOT / "pipelines" / name).read_text()
+        assert "/work/" not in text and "../shared" not in text, name
+
+
+def test_train_small_starts_each_stage_from_the_one_before_and_installs(tmp_path):
+    stage1 = tmp_path / "tiny_first.yaml"
+    stage1.write_text((CONFIGS / "tiny_test.yaml").read_text())
+    # A second stage whose own init_weights is a file that does not exist: the chain must
+    # replace it with stage 1's weights, or training would fail.
+    stage2 = tmp_path / "tiny_second.yaml"
+    stage2.write_text(stage1.read_text() + f"init_weights: {tmp_path / 'missing.safetensors'}\n")
+    installed = tmp_path / "package" / "shipped.safetensors"
+    args = [str(tmp_path / "out"), str(stage1), str(stage2), "--install", str(installed)]
+    result = run_pipeline("train_small.py", *args)
+    assert result.returncode == 0, result.stderr
+
+    first = tmp_path / "out" / "1-tiny_first" / "weights.safetensors"
+    second = tmp_path / "out" / "2-tiny_second"
+    saved = TrainConfig.from_yaml(second / "config.yaml")
+    assert Path(saved.init_weights) == first
+    assert installed.read_bytes() == (second / "weights.safetensors").read_bytes()
+    assert "val_f_score_of_means" in result.stdout
+    # Resuming a finished chain trains nothing more and installs the same weights.
+    again = run_pipeline("train_small.py", *args, "--resume")
+    assert again.returncode == 0, again.stderr
+    assert installed.read_bytes() == (second / "weights.safetensors").read_bytes()
+
+
+def test_a_user_error_is_one_line_without_a_traceback(tmp_path):
+    (tmp_path / "scene").mkdir()  # no sparse/0, raw.db or colmap.db
+    weights = tmp_path / "small.safetensors"
+    weights.write_bytes(b"")
+    args = [str(tmp_path / "scene"), "--weights", str(weights), "--work", str(tmp_path / "work")]
+    result = run_pipeline("compare_weights.py", *args)
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.startswith("Error: ") and "sparse" in result.stderr
+    missing = run_pipeline("train_small.py", str(tmp_path / "out"), str(tmp_path / "none.yaml"))
+    assert missing.returncode == 1 and "Traceback" not in missing.stderr
+    assert "none.yaml" in missing.stderr
