@@ -11,7 +11,8 @@ schemas in place, needs the write lock, and writes to the file header even when 
 - ``journal``: the sidecar record of verified pairs that makes a re-run resume;
 - ``database``: ``ColmapDatabase``, read-write through pycolmap;
 - ``reader``: ``DatabaseReader``, read-only through sqlite3;
-- ``pairing``: the pairs pycolmap's matchers would match.
+- ``pairing``: the pairs pycolmap's matchers would match;
+- ``model``: sparse models (read, relative poses of their images).
 
 Two SQLite libraries
 --------------------
