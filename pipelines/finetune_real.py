@@ -262,9 +262,7 @@ def main(
 ) -> None:
     """Pseudo ground truth per scene, the training files, fine-tuning and its curves."""
     try:
-        config = TrainConfig.from_yaml(config_path, list(overrides))
-        if config.init_weights is None:
-            raise ConfigError("the config names no init_weights to fine-tune")
+        config = TrainConfig.for_fine_tuning(config_path, list(overrides))
         scenes = [
             Scene("sacre_coeur", sacre_coeur, single_camera=False),
             *landmark_scenes(phototourism, out / "links", min_images),

@@ -25,15 +25,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 from pathlib import Path
 
 import click
 
 from scnet_sfm.data.dataset import concatenate_pairs, read_file_attrs, synthetic_file
 from scnet_sfm.data.rendered import RenderOptions, write_rendered
-from scnet_sfm.errors import ConfigError, DataError, ScnetError
-from scnet_sfm.model.weights import load_weights
+from scnet_sfm.errors import DataError, ScnetError
+from scnet_sfm.model.weights import install_weights
 from scnet_sfm.train import (
     TrainConfig,
     fit,
@@ -128,9 +127,7 @@ def main(
 ) -> None:
     """Rendered pairs, the initial validation, training, curves and (optionally) install."""
     try:
-        config = TrainConfig.from_yaml(config_path, list(overrides))
-        if config.init_weights is None:
-            raise ConfigError("the config names no init_weights to fine-tune")
+        config = TrainConfig.for_fine_tuning(config_path, list(overrides))
         options = RenderOptions.from_config(render_config, textures)
         scenes = {"train": train_scenes, "val": val_scenes}
         files = render_splits(data_dir, options, scenes, workers)
@@ -141,8 +138,7 @@ def main(
         result = fit(config, out / "train", resume=resume)
         weights = result.weights_path
         if install is not None:
-            load_weights(weights)  # never install a file the package could not load
-            shutil.copyfile(weights, install)
+            install_weights(weights, install)
     except ScnetError as error:
         raise click.ClickException(str(error)) from None
     metrics = out / "train" / "metrics.jsonl"

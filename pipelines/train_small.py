@@ -17,13 +17,12 @@ stage's training metadata (steps, wall time, data, validation F and mAP), writte
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import click
 
 from scnet_sfm.errors import ScnetError
-from scnet_sfm.model.weights import load_weights, read_metadata
+from scnet_sfm.model.weights import install_weights, read_metadata
 from scnet_sfm.train import TrainConfig, train
 
 
@@ -60,9 +59,7 @@ def main(output_dir, config_paths, resume, install, overrides) -> None:
     try:
         weights = train_stages(output_dir, list(config_paths), list(overrides), resume)
         if install is not None:
-            load_weights(weights)  # never install a file the package could not load
-            install.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(weights, install)
+            install_weights(weights, install)
     except ScnetError as error:
         raise click.ClickException(str(error)) from None
     metadata = read_metadata(weights)

@@ -219,3 +219,16 @@ def test_yaml_presets_match_code_presets(name):
 
     path = Path(__file__).parents[1] / "configs" / "model" / f"{name}.yaml"
     assert SCNetConfig.from_dict(load_yaml(path)) == SCNetConfig.preset(name)
+
+
+def test_install_weights_refuses_a_file_that_does_not_load(tmp_path):
+    from scnet_sfm.model.weights import install_weights
+
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not weights")
+    with pytest.raises(WeightsError):
+        install_weights(bad, tmp_path / "package" / "w.safetensors")
+    assert not (tmp_path / "package").exists()
+    good = save_weights(SCNet(SCNetConfig.preset("tiny")), tmp_path / "good.safetensors")
+    installed = install_weights(good, tmp_path / "package" / "w.safetensors")
+    assert load_weights(installed).config == SCNetConfig.preset("tiny")

@@ -341,3 +341,13 @@ def test_ddp_error_on_rank_zero_reaches_every_rank(tmp_path):
     mp.spawn(ddp_error_worker, args=(2, free_port(), config, str(tmp_path)), nprocs=2, join=True)
     assert "already holds a run" in (tmp_path / "rank0.error").read_text()
     assert "rank 0 could not prepare" in (tmp_path / "rank1.error").read_text()
+
+
+def test_fine_tuning_needs_init_weights(tmp_path):
+    from scnet_sfm.train import TrainConfig
+
+    with pytest.raises(ConfigError, match="names no init_weights to fine-tune"):
+        TrainConfig.for_fine_tuning(CONFIGS / "tiny_test.yaml")
+    start = tmp_path / "start.safetensors"
+    config = TrainConfig.for_fine_tuning(CONFIGS / "tiny_test.yaml", [f"init_weights={start}"])
+    assert config.init_weights is not None

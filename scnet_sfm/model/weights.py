@@ -6,6 +6,7 @@ Loading never executes code (no pickle) and never accepts a partial state dict.
 from __future__ import annotations
 
 import json
+import shutil
 from importlib import resources
 from pathlib import Path
 
@@ -80,3 +81,13 @@ def default_weights_path() -> Path | None:
     candidate = resources.files("scnet_sfm.model") / "weights" / DEFAULT_WEIGHTS
     path = Path(str(candidate))
     return path if path.is_file() else None
+
+
+def install_weights(src: str | Path, dst: str | Path) -> Path:
+    """Copy a weights file into place (e.g. the package's), after checking that it loads: a
+    file the package could not load is never installed."""
+    load_weights(src)
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dst)
+    return dst

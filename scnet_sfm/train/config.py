@@ -143,6 +143,14 @@ class TrainConfig:
     def from_yaml(cls, path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
         return cls.from_dict(apply_overrides(load_yaml(path), overrides or []))
 
+    @classmethod
+    def for_fine_tuning(cls, path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
+        """A config that continues from weights: one without ``init_weights`` is refused."""
+        config = cls.from_yaml(path, overrides)
+        if config.init_weights is None:
+            raise ConfigError(f"{path} names no init_weights to fine-tune")
+        return config
+
     def to_dict(self) -> dict:
         return plain(self)
 
