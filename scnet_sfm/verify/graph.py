@@ -1,0 +1,700 @@
+"""The view-graph stage: reject verified pairs whose relative rotation the rest of the graph
+contradicts (repeated facades, doppelgangers, unrelated photos with shared texture).
+
+A pair judged alone can be geometrically valid and still wrong. Across the graph it shows:
+the relative rotations around a cycle of true pairs compose to the identity (Zach et al., CVPR
+2010), and true pairs agree with one set of global camera rotations (GLOMAP, ECCV 2024). Two
+functions, used in this order:
+
+- :func:`calibrated_pairs` reads the verified pairs of a database and recomputes their
+  relative rotations with focal lengths calibrated from the F matrices of the whole graph
+  (``pycolmap.calibrate_view_graph``, run on a scratch database). Rotations from COLMAP's
+  guessed focal (1.2 x the image size) are off by tens of degrees on some pairs, which the
+  graph reads as contradictions: on 1,035 true pairs with a focal 40 % off, 279 were cut
+  before calibration and none after.
+- :func:`reject_inconsistent_pairs` decides, without a database:
+
+  1. Triangle voting. Every pair is scored by the weighted share of its triangles that close
+     within ``max_cycle_error_deg``. Pairs below ``min_consistent_share`` are removed worst
+     first (in rounds: a pair goes once no worse pair shares a contradicting triangle with
+     it), the triangles they were in stop counting, and the rest are scored again. Worst
+     first matters: a true pair that shares triangles with wrong ones scores low only until
+     those are gone.
+  2. Rotation averaging (``pycolmap.run_rotation_averaging``: L1, then IRLS) on each
+     connected component of what voting kept, and GLOMAP's filter: a pair is kept when its
+     relative rotation is within ``max_rotation_error_deg`` of what the global rotations
+     predict. Every pair is measured, so a true pair that voting removed comes back.
+     Averaging and filtering repeat until nothing changes.
+  3. Voting is a heuristic, so averaging also starts from all pairs, and the outcome that
+     keeps more pair weight wins.
+
+  A pair on no cycle of the kept pairs (a bridge) cannot disagree with any rotations and is
+  kept, unless its own triangles contradicted it: then nothing is left that could confirm
+  it (e.g. the last of several photos of one landmark matched to another; the others were
+  removed first).
+
+What rotations cannot see or settle:
+- a repeated structure seen under the same rotation (a facade shifted by one window bay):
+  that needs translations or tracks;
+- a wrong pair that is a bridge (the only link between two landmarks);
+- a block of mutually consistent wrong pairs that outweighs the true pairs on the cycles
+  through it (where the block is the smaller set, averaging finds the truth, as
+  tests/test_graph.py shows);
+- a loop without chords (each image matched only to the next) closed by a wrong pair:
+  averaging spreads the loop's error over all its pairs, and they all go once their share
+  exceeds ``max_rotation_error_deg``;
+- rotations from focal lengths that calibration cannot recover (see :func:`calibrated_pairs`).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ..colmap import ColmapDatabase
+from ..errors import ConfigError, GeometryError
+
+# Why a pair was kept or rejected (GraphVerdict.reason).
+CONSISTENT = "consistent"  # kept: on a cycle of kept pairs and agrees with the rotations
+BRIDGE = "bridge"  # kept: on no cycle of kept pairs, so no rotation can contradict it
+UNJUDGED = "unjudged"  # kept: rotation averaging failed on its component
+ROTATION = "rotation"  # rejected: disagrees with the averaged rotations
+UNSUPPORTED = "unsupported"  # rejected: its triangles contradict it, no kept cycle confirms it
+
+_CALIBRATED = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+
+
+@dataclass(frozen=True)
+class GraphOptions:
+    """Settings of the view-graph stage.
+
+    Attributes:
+        max_cycle_error_deg: a triangle of pairs is consistent when its three relative rotations
+            compose to within this angle of the identity (the first probe of issue 13: 5).
+        min_consistent_share: a pair whose weighted share of consistent triangles is below
+            this is contradicted: voting removes such pairs worst first, and one left on no
+            cycle of the kept pairs is rejected; 0 turns both off.
+        max_triangles_per_pair: a pair votes with at most this many triangles (those through
+            its strongest neighbours), which bounds the work on dense graphs.
+        max_rotation_error_deg: a pair on a cycle is kept when its relative rotation is within
+            this angle of the averaged global rotations (GLOMAP's default: 10).
+        max_iterations: rounds of rotation averaging and filtering (GLOMAP runs 2).
+        l1_iterations: L1 rounds of pycolmap's rotation averaging before its IRLS. GLOMAP's 5
+            leave images where a wrong pair of the spanning tree that starts the averaging put
+            them: on 1,000 images with 10,000 pairs, 30 % of them wrong, 5 rounds cut 114 of
+            6,943 true pairs and 20 rounds none (tests/test_graph.py).
+        calibrate: calibrate focal lengths before reading rotations (:func:`calibrated_pairs`).
+        seed: random seed of pycolmap's rotation averaging, for repeatable decisions.
+    """
+
+    max_cycle_error_deg: float = 5.0
+    min_consistent_share: float = 0.5
+    max_triangles_per_pair: int = 50
+    max_rotation_error_deg: float = 10.0
+    max_iterations: int = 3
+    l1_iterations: int = 20
+    calibrate: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive = {
+            "max_cycle_error_deg": self.max_cycle_error_deg,
+            "max_rotation_error_deg": self.max_rotation_error_deg,
+        }
+        for name, value in positive.items():
+            if not value > 0:
+                raise ConfigError(f"{name} must be > 0, got {value}")
+        if not 0 <= self.min_consistent_share <= 1:
+            raise ConfigError(
+                f"min_consistent_share must be in [0, 1], got {self.min_consistent_share}"
+            )
+        at_least_one = {
+            "max_triangles_per_pair": self.max_triangles_per_pair,
+            "max_iterations": self.max_iterations,
+            "l1_iterations": self.l1_iterations,
+        }
+        for name, value in at_least_one.items():
+            if value < 1:
+                raise ConfigError(f"{name} must be >= 1, got {value}")
+
+
+@dataclass(frozen=True)
+class GraphPair:
+    """One verified pair as the graph sees it.
+
+    Attributes:
+        pair_id: COLMAP pair id of (image_id1, image_id2).
+        image_id1: the smaller image id.
+        image_id2: the larger image id.
+        rotation: cam2_from_cam1 rotation (x2 = R x1 for directions): a (3, 3) matrix or a
+            ``pycolmap.Rotation3d``; stored as a (3, 3) float64 array.
+        num_inliers: inlier matches of the pair's geometry.
+        confidence: trust in the pair in (0, 1], e.g. SC-Net's share of confident inliers.
+        calibrated: whether ``rotation`` comes from calibrated focal lengths (information
+            only; the decision does not read it).
+    """
+
+    pair_id: int
+    image_id1: int
+    image_id2: int
+    rotation: np.ndarray
+    num_inliers: int
+    confidence: float = 1.0
+    calibrated: bool = False
+
+    def __post_init__(self) -> None:
+        pair = f"pair {self.pair_id} ({self.image_id1}, {self.image_id2})"
+        if pycolmap.image_pair_to_pair_id(self.image_id1, self.image_id2) != self.pair_id or (
+            self.image_id1 >= self.image_id2
+        ):
+            raise GeometryError(f"{pair}: image ids must be in stored order and match the id")
+        rotation = self.rotation
+        if isinstance(rotation, pycolmap.Rotation3d):
+            rotation = rotation.matrix()
+        rotation = np.asarray(rotation, dtype=np.float64)
+        if rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6):
+            raise GeometryError(f"{pair}: rotation must be a (3, 3) rotation matrix")
+        object.__setattr__(self, "rotation", rotation)  # frozen: the one normalization
+        if self.num_inliers < 1 or not 0 < self.confidence <= 1:
+            raise GeometryError(
+                f"{pair}: needs num_inliers >= 1 and confidence in (0, 1], got "
+                f"{self.num_inliers} and {self.confidence}"
+            )
+
+    @property
+    def weight(self) -> float:
+        """confidence x sqrt(num_inliers): a rotation's precision grows as the square root of
+        its inliers, and a linear count would let one pair with thousands of repeated-texture
+        inliers outvote several true pairs."""
+        return self.confidence * float(np.sqrt(self.num_inliers))
+
+
+@dataclass(frozen=True)
+class GraphVerdict:
+    """Why one pair was kept or rejected.
+
+    Attributes:
+        pair_id: the pair.
+        kept: whether it stays verified.
+        reason: ``consistent``, ``bridge`` or ``unjudged`` (kept); ``rotation`` or
+            ``unsupported`` (rejected); see the module docstring.
+        num_triangles: triangles it voted with (before any removal).
+        consistent_share: weighted share of those that close; NaN without triangles.
+        rotation_error_deg: angle between its rotation and the averaged global rotations; NaN
+            when no averaging covered both images.
+        averaged_rotation: (3, 3) cam2_from_cam1 that the averaged global rotations predict,
+            None where ``rotation_error_deg`` is NaN. A rejected pair's matches that agree
+            with it are the true minority a doppelganger model may have outvoted.
+    """
+
+    pair_id: int
+    kept: bool
+    reason: str
+    num_triangles: int
+    consistent_share: float
+    rotation_error_deg: float
+    averaged_rotation: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class GraphDecision:
+    """The stage's verdicts, one per input pair in input order."""
+
+    verdicts: tuple[GraphVerdict, ...]
+
+    @property
+    def rejected_pair_ids(self) -> frozenset[int]:
+        """Pairs that lose their two-view geometry."""
+        return frozenset(v.pair_id for v in self.verdicts if not v.kept)
+
+    def counts(self) -> dict[str, int]:
+        """Number of pairs per reason, for summaries."""
+        counts: dict[str, int] = {}
+        for verdict in self.verdicts:
+            counts[verdict.reason] = counts.get(verdict.reason, 0) + 1
+        return counts
+
+
+@dataclass(frozen=True)
+class _Graph:
+    """Pairs as arrays over nodes 0..N-1 (images in ascending id order, so node1 < node2).
+
+    Attributes:
+        image_ids: (N,) image id of each node.
+        node1, node2: (E,) nodes of each pair.
+        rotations: (E, 3, 3) cam2_from_cam1.
+        weights: (E,) GraphPair.weight.
+    """
+
+    image_ids: np.ndarray
+    node1: np.ndarray
+    node2: np.ndarray
+    rotations: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def from_pairs(cls, pairs: Sequence[GraphPair]) -> _Graph:
+        pair_ids = [pair.pair_id for pair in pairs]
+        if len(set(pair_ids)) != len(pair_ids):
+            raise GeometryError("each pair may appear only once in the view graph")
+        ids1 = np.array([pair.image_id1 for pair in pairs], dtype=np.int64)
+        ids2 = np.array([pair.image_id2 for pair in pairs], dtype=np.int64)
+        image_ids, nodes = np.unique(np.concatenate([ids1, ids2]), return_inverse=True)
+        rotations = np.array([pair.rotation for pair in pairs], dtype=np.float64)
+        weights = np.array([pair.weight for pair in pairs], dtype=np.float64)
+        return cls(image_ids, nodes[: len(pairs)], nodes[len(pairs) :], rotations, weights)
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.image_ids)
+
+    @property
+    def num_edges(self) -> int:
+        return len(self.node1)
+
+
+def reject_inconsistent_pairs(
+    pairs: Sequence[GraphPair], options: GraphOptions | None = None
+) -> GraphDecision:
+    """Decide which verified pairs the view graph contradicts (see the module docstring).
+
+    Pure: reads nothing but its arguments.
+
+    Args:
+        pairs: the verified pairs, each once.
+        options: thresholds (defaults: GraphOptions()).
+
+    Returns:
+        One verdict per pair, in the order of ``pairs``.
+    """
+    options = options or GraphOptions()
+    if not pairs:
+        return GraphDecision(())
+    graph = _Graph.from_pairs(pairs)
+    triangles = _triangles(graph, options.max_triangles_per_pair)
+    consistent = _cycle_errors(graph.rotations, triangles) < options.max_cycle_error_deg
+    num_triangles, share = _vote_shares(graph, triangles, consistent, np.ones(len(triangles), bool))
+    voted = _peel(graph, triangles, consistent, options.min_consistent_share)
+    contradicted = share < options.min_consistent_share  # NaN (no triangle): not contradicted
+    # Voting is a heuristic clean-up: where it removed pairs, averaging also starts from all
+    # pairs, and the hypothesis that keeps more pair weight wins. Noisy true triangles can
+    # make voting remove enough true pairs around a doppelganger block for the block to win
+    # the averaging; averaging all pairs is robust to many wrong pairs on its own.
+    starts = [voted] if voted.all() else [voted, np.ones_like(voted)]
+    results = [_filter_by_averaging(graph, start, contradicted, options) for start in starts]
+    result = max(results, key=lambda r: graph.weights[r.kept].sum())
+    reasons = _reasons(graph, result, options)
+    verdicts = tuple(
+        GraphVerdict(
+            pair.pair_id,
+            bool(result.kept[e]),
+            reasons[e],
+            int(num_triangles[e]),
+            float(share[e]),
+            float(result.errors[e]),
+            None if np.isnan(result.errors[e]) else result.averaged[e],
+        )
+        for e, pair in enumerate(pairs)
+    )
+    return GraphDecision(verdicts)
+
+
+@dataclass(frozen=True)
+class _Filtered:
+    """Per edge: kept (E,), the rotation the averaged global rotations predict (E, 3, 3) and
+    its angle to the edge's own (E,), both NaN where no averaging covered both nodes, and
+    whether averaging failed on the edge's component (E,)."""
+
+    kept: np.ndarray
+    averaged: np.ndarray
+    errors: np.ndarray
+    unjudged: np.ndarray
+
+
+def _filter_by_averaging(
+    graph: _Graph, start: np.ndarray, contradicted: np.ndarray, options: GraphOptions
+) -> _Filtered:
+    """Average rotations over the kept pairs and keep the pairs that agree with them, or that
+    no averaging could judge and no triangle contradicts; then reject the contradicted pairs
+    that are on no cycle of what is kept (nothing can confirm them). Repeat until nothing
+    changes.
+
+    Args:
+        start: (E,) pairs the first averaging uses.
+        contradicted: (E,) pairs whose triangles mostly do not close.
+    """
+    kept = start
+    for _ in range(options.max_iterations):
+        averaged, unjudged = _averaged_relative_rotations(graph, kept, options)
+        with np.errstate(invalid="ignore"):
+            errors = _angles_deg(np.swapaxes(graph.rotations, 1, 2) @ averaged)
+        unseen = (np.isnan(errors) & ~contradicted) | (unjudged & kept)
+        agree = (errors <= options.max_rotation_error_deg) | unseen
+        # Removing a bridge breaks no cycle, so one pass leaves no new bridges behind.
+        updated = agree & ~(contradicted & _bridges(graph, agree))
+        if np.array_equal(updated, kept):
+            break
+        kept = updated
+    return _Filtered(kept, averaged, errors, unjudged)
+
+
+def _reasons(graph: _Graph, result: _Filtered, options: GraphOptions) -> list[str]:
+    """Reason of each pair's verdict (the module's CONSISTENT ... UNSUPPORTED)."""
+    disagrees = result.errors > options.max_rotation_error_deg
+    rejected = np.where(disagrees, ROTATION, UNSUPPORTED)
+    judged = np.where(result.unjudged, UNJUDGED, CONSISTENT)
+    kept = np.where(_bridges(graph, result.kept), BRIDGE, judged)
+    return np.where(result.kept, kept, rejected).tolist()
+
+
+def _triangles(graph: _Graph, cap: int) -> np.ndarray:
+    """(T, 3) edge indices (ab, bc, ac) of the triangles a < b < c, each once; every edge
+    contributes at most ``cap`` triangles, those whose weaker other edge is strongest."""
+    nodes = np.concatenate([graph.node1, graph.node2])
+    others = np.concatenate([graph.node2, graph.node1])
+    edges = np.tile(np.arange(graph.num_edges), 2)
+    order = np.lexsort((others, nodes))
+    starts = np.searchsorted(nodes[order], np.arange(graph.num_nodes + 1))
+    neighbours = [others[order[starts[n] : starts[n + 1]]] for n in range(graph.num_nodes)]
+    incident = [edges[order[starts[n] : starts[n + 1]]] for n in range(graph.num_nodes)]
+    found = []
+    for a, b in zip(graph.node1.tolist(), graph.node2.tolist(), strict=True):
+        common, in_a, in_b = np.intersect1d(
+            neighbours[a], neighbours[b], assume_unique=True, return_indices=True
+        )
+        if len(common) > cap:
+            strength = np.minimum(
+                graph.weights[incident[a][in_a]], graph.weights[incident[b][in_b]]
+            )
+            common = common[np.argpartition(-strength, cap)[:cap]]
+        found.append(np.stack([np.full(len(common), a), np.full(len(common), b), common], 1))
+    corners = np.sort(np.concatenate(found), axis=1)
+    # One int64 key per triangle and per edge: unique and lookup on flat arrays are fast.
+    size = np.int64(graph.num_nodes)
+    keys = np.unique((corners[:, 0] * size + corners[:, 1]) * size + corners[:, 2])
+    corners = np.stack([keys // (size * size), keys // size % size, keys % size], axis=1)
+    edge_keys = graph.node1 * size + graph.node2
+    by_key = np.argsort(edge_keys)
+    columns = [(0, 1), (1, 2), (0, 2)]
+    return np.stack(
+        [
+            by_key[np.searchsorted(edge_keys, corners[:, i] * size + corners[:, j], sorter=by_key)]
+            for i, j in columns
+        ],
+        axis=1,
+    )
+
+
+def _cycle_errors(rotations: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(T,) degrees by which R_ac^T R_bc R_ab misses the identity for triangles (ab, bc, ac)."""
+    ab, bc, ac = (rotations[triangles[:, i]] for i in range(3))
+    return _angles_deg(np.swapaxes(ac, 1, 2) @ bc @ ab)
+
+
+def _angles_deg(rotations: np.ndarray) -> np.ndarray:
+    """(K,) rotation angles in degrees of (K, 3, 3) rotation matrices."""
+    cosine = (np.trace(rotations, axis1=1, axis2=2) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+
+
+def _vote_shares(
+    graph: _Graph, triangles: np.ndarray, consistent: np.ndarray, alive: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(E,) live triangles per edge and (E,) their weighted share that closes (NaN for none).
+
+    A triangle counts for an edge with the weight of the weaker of its other two edges:
+    it is only as trustworthy as its least trusted witness."""
+    weights = graph.weights[triangles]
+    witness = np.stack(
+        [
+            np.minimum(weights[:, 1], weights[:, 2]),
+            np.minimum(weights[:, 0], weights[:, 2]),
+            np.minimum(weights[:, 0], weights[:, 1]),
+        ],
+        axis=1,
+    )[alive]
+    edges = triangles[alive].ravel()
+    count = np.bincount(edges, minlength=graph.num_edges)
+    total = np.bincount(edges, witness.ravel(), graph.num_edges)
+    support = np.bincount(edges, (witness * consistent[alive, None]).ravel(), graph.num_edges)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return count, np.where(count > 0, support / total, np.nan)
+
+
+def _peel(
+    graph: _Graph, triangles: np.ndarray, consistent: np.ndarray, min_share: float
+) -> np.ndarray:
+    """(E,) edges that survive voting.
+
+    Each round removes the edges whose share is below ``min_share`` and that rank worst
+    (lowest share, then lowest weight) in every live inconsistent triangle they are in; a
+    removed edge's triangles stop counting. The worst edge overall always qualifies, so each
+    round removes something; removing only local minima keeps a true edge from being removed
+    for a conflict that a worse edge of the same triangle explains.
+    """
+    alive_edge = np.ones(graph.num_edges, dtype=bool)
+    alive = np.ones(len(triangles), dtype=bool)
+    while True:
+        _, share = _vote_shares(graph, triangles, consistent, alive)
+        candidate = alive_edge & (share < min_share)  # NaN (no live triangle) never qualifies
+        if not candidate.any():
+            return alive_edge
+        rank = np.empty(graph.num_edges, dtype=np.int64)
+        rank[
+            np.lexsort((np.arange(graph.num_edges), graph.weights, np.nan_to_num(share, nan=2)))
+        ] = np.arange(graph.num_edges)
+        conflicts = triangles[alive & ~consistent]
+        ranks = rank[conflicts]
+        not_worst = (ranks != ranks.min(axis=1, keepdims=True)).ravel()
+        beaten = np.bincount(conflicts.ravel(), not_worst, graph.num_edges) > 0
+        removed = candidate & ~beaten
+        alive_edge &= ~removed
+        alive &= alive_edge[triangles].all(axis=1)
+
+
+def _bridges(graph: _Graph, mask: np.ndarray) -> np.ndarray:
+    """(E,) edges of ``mask`` whose removal disconnects their component (on no cycle);
+    Tarjan's low-link, iterative so that long chains do not hit the recursion limit."""
+    adjacency: list[list[tuple[int, int]]] = [[] for _ in range(graph.num_nodes)]
+    for edge in np.flatnonzero(mask).tolist():
+        a, b = int(graph.node1[edge]), int(graph.node2[edge])
+        adjacency[a].append((b, edge))
+        adjacency[b].append((a, edge))
+    discovered = [-1] * graph.num_nodes
+    low = [0] * graph.num_nodes
+    bridge = np.zeros(graph.num_edges, dtype=bool)
+    clock = 0
+    for root in range(graph.num_nodes):
+        if discovered[root] >= 0 or not adjacency[root]:
+            continue
+        discovered[root] = low[root] = clock
+        clock += 1
+        stack = [(root, -1, 0)]  # (node, edge it was reached by, next adjacency index)
+        while stack:
+            node, via, index = stack[-1]
+            if index < len(adjacency[node]):
+                stack[-1] = (node, via, index + 1)
+                child, edge = adjacency[node][index]
+                if edge == via:
+                    continue
+                if discovered[child] >= 0:
+                    low[node] = min(low[node], discovered[child])
+                else:
+                    discovered[child] = low[child] = clock
+                    clock += 1
+                    stack.append((child, edge, 0))
+                continue
+            stack.pop()
+            if stack:
+                parent = stack[-1][0]
+                low[parent] = min(low[parent], low[node])
+                if low[node] > discovered[parent]:
+                    bridge[via] = True
+    return bridge
+
+
+def _averaged_relative_rotations(
+    graph: _Graph, kept: np.ndarray, options: GraphOptions
+) -> tuple[np.ndarray, np.ndarray]:
+    """Average rotations over each component of ``kept`` that has a cycle and predict every
+    edge's relative rotation from them.
+
+    Returns:
+        (E, 3, 3) cam2_from_cam1 from the averaged rotations (NaN where the edge's nodes are
+        not in one averaged component), and (E,) whether the edge lies in a component whose
+        averaging failed.
+    """
+    adjacency = coo_matrix(
+        (np.ones(int(kept.sum())), (graph.node1[kept], graph.node2[kept])),
+        shape=(graph.num_nodes, graph.num_nodes),
+    )
+    _, labels = connected_components(adjacency, directed=False)
+    global_rotations = np.full((graph.num_nodes, 3, 3), np.nan)
+    failed = np.zeros(graph.num_nodes, dtype=bool)
+    edges_per_label = np.bincount(labels[graph.node1[kept]], minlength=labels.max() + 1)
+    # A tree fits any rotations exactly, so only components with a cycle can contradict a pair.
+    for label in np.flatnonzero(edges_per_label >= np.bincount(labels)):
+        nodes = np.flatnonzero(labels == label)
+        edges = np.flatnonzero(kept & (labels[graph.node1] == label))
+        solved = _average_rotations(graph, nodes, edges, options)
+        if solved is None:
+            failed[nodes] = True
+        else:
+            global_rotations[nodes] = solved
+    first, second = global_rotations[graph.node1], global_rotations[graph.node2]
+    same = labels[graph.node1] == labels[graph.node2]
+    averaged = np.where(same[:, None, None], second @ np.swapaxes(first, 1, 2), np.nan)
+    return averaged, same & failed[graph.node1]
+
+
+def _average_rotations(
+    graph: _Graph,
+    nodes: np.ndarray,
+    edges: np.ndarray,
+    options: GraphOptions,
+) -> np.ndarray | None:
+    """(len(nodes), 3, 3) cam_from_world rotations of one connected component from pycolmap's
+    rotation averaging over ``edges``, or None when it fails."""
+    reconstruction = pycolmap.Reconstruction()
+    # Rotation averaging needs cameras, rigs and frames; their intrinsics play no part.
+    camera = pycolmap.Camera(
+        camera_id=1, model="SIMPLE_PINHOLE", width=1, height=1, params=[1, 0.5, 0.5]
+    )
+    reconstruction.add_camera_with_trivial_rig(camera)
+    for node in nodes.tolist():
+        reconstruction.add_image_with_trivial_frame(
+            pycolmap.Image(name=str(node), camera_id=1, image_id=node + 1)
+        )
+    # num_matches only orders the maximum spanning tree that starts the averaging (uniform
+    # reweighting, GLOMAP's default); an integer, so weights are scaled to 1..1000.
+    tree_weights = np.maximum(1, np.round(1000 * graph.weights / graph.weights.max()))
+    pose_graph = pycolmap.PoseGraph()
+    for edge in edges.tolist():
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(graph.rotations[edge]), np.zeros(3))
+        pose_edge = pycolmap.PoseGraphEdge(pose)
+        pose_edge.num_matches = int(tree_weights[edge])
+        pose_graph.add_edge(int(graph.node1[edge]) + 1, int(graph.node2[edge]) + 1, pose_edge)
+    estimator = pycolmap.RotationEstimatorOptions()
+    estimator.random_seed = options.seed
+    estimator.max_num_l1_iterations = options.l1_iterations
+    # 0 turns pycolmap's own filter off: it would also drop every image outside the largest
+    # component that remains, and the decision here needs the errors of all pairs.
+    estimator.max_rotation_error_deg = 0.0
+    if not pycolmap.run_rotation_averaging(estimator, pose_graph, reconstruction, []):
+        return None
+    images = [reconstruction.image(node + 1) for node in nodes.tolist()]
+    if not all(image.has_pose for image in images):
+        return None
+    return np.array([image.cam_from_world().rotation.matrix() for image in images])
+
+
+def calibrated_pairs(
+    database: ColmapDatabase,
+    pair_ids: Iterable[int],
+    options: GraphOptions | None = None,
+    confidences: Mapping[int, float] | None = None,
+) -> list[GraphPair]:
+    """The graph's view of verified pairs: their relative rotations, calibrated when
+    ``options.calibrate`` is set.
+
+    Calibration runs ``pycolmap.calibrate_view_graph`` on a scratch database in a temporary
+    folder that holds only the cameras, the images and the pairs' two-view geometries; the
+    user's database is only read. pycolmap estimates the focal length of every camera without
+    a prior from all F matrices together (Fetzer et al., WACV 2020) and turns each F it can
+    explain into an essential matrix (CALIBRATED); ``pycolmap.estimate_two_view_geometry_pose``
+    then decomposes it on the pair's inliers, as COLMAP's global mapper does. Its own pose
+    re-estimation (a RANSAC per pair) is off: 20x slower for the same rotations (1,035 pairs:
+    2.2 s against 0.1 s, median error 0.10 against 0.13 degrees). A pair it cannot calibrate
+    keeps its stored rotation with ``calibrated=False``.
+
+    F determines the focal length only where the optical axes do not all meet in one point.
+    Where they do (a turntable, an orbit aimed at one spot, ``pycolmap.synthesize_dataset``),
+    pycolmap keeps about the guess and reports most pairs as calibrated all the same: on such
+    a scene with a true focal of 2000 px, it moved 1229 to 1214, and the graph then cut 56 of
+    120 true pairs.
+
+    Args:
+        database: the open database (read only).
+        pair_ids: pairs to read; those without a stored geometry with a relative pose and
+            inliers are left out (the graph cannot judge them).
+        options: the stage's options (defaults: GraphOptions()).
+        confidences: optional ``GraphPair.confidence`` by pair id (default 1).
+
+    Returns:
+        The pairs in ascending pair id order.
+    """
+    options = options or GraphOptions()
+    confidences = confidences or {}
+    stored = _stored_geometries(database, pair_ids)
+    calibrated: dict[int, np.ndarray] = {}
+    if options.calibrate and stored:
+        calibrated = _calibrated_rotations(database, stored)
+    pairs = []
+    for pair_id in sorted(stored):
+        image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+        rotation = calibrated.get(pair_id, stored[pair_id].cam2_from_cam1.rotation.matrix())
+        pairs.append(
+            GraphPair(
+                pair_id,
+                image_id1,
+                image_id2,
+                rotation,
+                len(stored[pair_id].inlier_matches),
+                confidences.get(pair_id, 1.0),
+                calibrated=pair_id in calibrated,
+            )
+        )
+    return pairs
+
+
+def _stored_geometries(
+    database: ColmapDatabase, pair_ids: Iterable[int]
+) -> dict[int, pycolmap.TwoViewGeometry]:
+    """Stored geometries with a relative pose and inliers, by pair id."""
+    stored = {}
+    for pair_id in set(pair_ids):
+        geometry = database.geometry(*pycolmap.pair_id_to_image_pair(pair_id))
+        usable = geometry is not None and geometry.cam2_from_cam1 is not None
+        if usable and len(geometry.inlier_matches) > 0:
+            stored[pair_id] = geometry
+    return stored
+
+
+def _calibrated_rotations(
+    database: ColmapDatabase, geometries: Mapping[int, pycolmap.TwoViewGeometry]
+) -> dict[int, np.ndarray]:
+    """cam2_from_cam1 rotations by pair id of the pairs pycolmap could calibrate."""
+    calibration = pycolmap.ViewGraphCalibrationOptions()
+    calibration.reestimate_relative_pose = False
+    with tempfile.TemporaryDirectory(prefix="scnet-graph-") as folder:
+        path = Path(folder) / "calibration.db"
+        _write_scratch_database(database, geometries, path)
+        if not pycolmap.calibrate_view_graph(path, calibration):
+            return {}
+        with pycolmap.Database.open(path) as scratch:
+            cameras = {camera.camera_id: camera for camera in scratch.read_all_cameras()}
+            pair_ids, results = scratch.read_two_view_geometries()
+    images = database.images()
+    rotations = {}
+    for pair_id, result in zip(pair_ids, results, strict=True):
+        if result.config != _CALIBRATED:
+            continue  # DEGENERATE: F disagrees with the calibrated focal lengths
+        image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+        # The scratch geometry still holds the pose of the guessed focal; decompose the new E.
+        if pycolmap.estimate_two_view_geometry_pose(
+            cameras[images[image_id1].camera_id],
+            database.keypoints(image_id1),
+            cameras[images[image_id2].camera_id],
+            database.keypoints(image_id2),
+            result,
+        ):
+            rotations[pair_id] = result.cam2_from_cam1.rotation.matrix()
+    return rotations
+
+
+def _write_scratch_database(
+    database: ColmapDatabase, geometries: Mapping[int, pycolmap.TwoViewGeometry], path: Path
+) -> None:
+    """What calibrate_view_graph reads without pose re-estimation: cameras and images (ids
+    kept) and the pairs' stored geometries."""
+    image_pairs = {pair_id: pycolmap.pair_id_to_image_pair(pair_id) for pair_id in geometries}
+    image_ids = sorted({image_id for pair in image_pairs.values() for image_id in pair})
+    images = database.images()
+    with pycolmap.Database.open(path) as scratch, pycolmap.DatabaseTransaction(scratch):
+        for camera_id in sorted({images[image_id].camera_id for image_id in image_ids}):
+            scratch.write_camera(database.cameras()[camera_id], use_camera_id=True)
+        for image_id in image_ids:
+            image = images[image_id]
+            scratch.write_image(
+                pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image_id),
+                use_image_id=True,
+            )
+        for pair_id, geometry in geometries.items():
+            scratch.write_two_view_geometry(*image_pairs[pair_id], geometry)

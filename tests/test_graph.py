@@ -1,0 +1,371 @@
+"""The view-graph stage: synthetic view graphs with planted wrong pairs, its scale, and the
+calibration that makes rotations from guessed focal lengths fit to judge."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial.transform import Rotation
+
+from scnet_sfm.colmap import ColmapDatabase
+from scnet_sfm.errors import ConfigError, GeometryError
+from scnet_sfm.two_view import estimate_geometry
+from scnet_sfm.verify.graph import (
+    BRIDGE,
+    CONSISTENT,
+    ROTATION,
+    GraphOptions,
+    GraphPair,
+    calibrated_pairs,
+    reject_inconsistent_pairs,
+)
+
+
+def about_z(degrees: float) -> np.ndarray:
+    return Rotation.from_euler("z", degrees, degrees=True).as_matrix()
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    return Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+
+
+def perturbed(rotation: np.ndarray, noise_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """``rotation`` after a random rotation of about ``noise_deg`` per axis."""
+    return Rotation.from_rotvec(rng.normal(0, np.radians(noise_deg), 3)).as_matrix() @ rotation
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
+
+
+@dataclass
+class LabelledGraph:
+    """Pairs and what each truly is: true, bridge (true, on no cycle), doppelganger, random,
+    cross (between two landmarks)."""
+
+    pairs: list[GraphPair]
+    labels: dict[int, str]
+
+    def add(self, image_id1: int, image_id2: int, rotation: np.ndarray, label: str, inliers=200):
+        """Add cam2_from_cam1 ``rotation`` of (image_id1, image_id2) in either id order."""
+        if image_id1 > image_id2:
+            image_id1, image_id2, rotation = image_id2, image_id1, rotation.T
+        pair_id = pycolmap.image_pair_to_pair_id(image_id1, image_id2)
+        if pair_id not in self.labels:
+            self.labels[pair_id] = label
+            self.pairs.append(GraphPair(pair_id, image_id1, image_id2, rotation, int(inliers)))
+
+    def outcome(self, options: GraphOptions | None = None) -> tuple[Counter, dict]:
+        """(label, kept) counts and the verdicts by pair id."""
+        decision = reject_inconsistent_pairs(self.pairs, options)
+        counts = Counter((self.labels[v.pair_id], v.kept) for v in decision.verdicts)
+        return counts, {v.pair_id: v for v in decision.verdicts}
+
+
+def ring_scene(seed: int, noise_deg: float = 1.0) -> LabelledGraph:
+    """Images 1-40 on a circle around a building with four equal facades, all looking at it.
+
+    - true pairs: images within 40 degrees of azimuth (about 4 on each side), 170 pairs;
+    - doppelganger block: images 1-5 matched to those 80-100 degrees further on as if the
+      building were turned by 90 degrees (15 pairs). They agree with each other, so every
+      triangle through them closes; only the loop around the building contradicts them, and
+      a fold that suited them would have to break about 20 true pairs of the ring;
+    - 15 pairs of far-apart images with random rotations (unrelated photos);
+    - a second landmark, images 111-115, tied to image 4 by 2 random pairs;
+    - bridges: image 101 seen only with image 2, and a chain 102-103 hanging off image 7.
+    """
+    rng = np.random.default_rng(seed)
+    azimuths = np.arange(40) * 9.0
+    # Camera axes: x along the circle, y down, z towards the building (world z up).
+    facing = np.array([[0.0, 1, 0], [0, 0, -1], [-1, 0, 0]])
+    world_to_camera = [perturbed(facing @ about_z(-a), 3, rng) for a in azimuths]
+    graph = LabelledGraph([], {})
+
+    def true_pair(i: int, j: int) -> None:
+        relative = world_to_camera[j] @ world_to_camera[i].T
+        graph.add(i + 1, j + 1, perturbed(relative, noise_deg, rng), "true", rng.integers(100, 400))
+
+    def apart(i: int, j: int) -> float:
+        return abs((azimuths[j] - azimuths[i] + 180) % 360 - 180)
+
+    for i in range(40):
+        for j in range(i + 1, 40):
+            if apart(i, j) <= 40:
+                true_pair(i, j)
+    turn = about_z(90)
+    for i in range(5):
+        for j in range(40):
+            if 80 <= (azimuths[j] - azimuths[i]) % 360 <= 100:
+                fake = world_to_camera[j] @ turn @ world_to_camera[i].T
+                graph.add(i + 1, j + 1, perturbed(fake, noise_deg, rng), "doppelganger", 300)
+    while sum(label == "random" for label in graph.labels.values()) < 15:
+        i, j = rng.choice(40, 2, replace=False)
+        if apart(i, j) > 40:
+            graph.add(i + 1, j + 1, random_rotation(rng), "random", rng.integers(30, 200))
+    for image_id1, image_id2 in ((2, 101), (7, 102), (102, 103)):
+        graph.add(image_id1, image_id2, random_rotation(rng), "bridge")
+    landmark = [random_rotation(rng) for _ in range(5)]
+    for a in range(5):
+        for b in range(a + 1, 5):
+            relative = perturbed(landmark[b] @ landmark[a].T, noise_deg, rng)
+            graph.add(111 + a, 111 + b, relative, "true")
+    graph.add(4, 111, random_rotation(rng), "cross")
+    graph.add(4, 112, random_rotation(rng), "cross")
+    return graph
+
+
+@pytest.mark.parametrize(("seed", "noise_deg"), [(0, 1.0), (1, 1.0), (2, 1.0), (3, 2.0)])
+def test_planted_wrong_pairs_are_cut_and_true_pairs_kept(seed: int, noise_deg: float) -> None:
+    graph = ring_scene(seed, noise_deg)
+    counts, verdicts = graph.outcome()
+    total = Counter(graph.labels.values())
+    assert counts["random", False] == total["random"] == 15
+    assert counts["cross", False] == total["cross"] == 2
+    assert counts["doppelganger", False] >= 0.9 * total["doppelganger"]
+    assert counts["true", True] >= 0.99 * total["true"]
+    bridges = [v for pair_id, v in verdicts.items() if graph.labels[pair_id] == "bridge"]
+    assert [(v.kept, v.reason) for v in bridges] == [(True, BRIDGE)] * 3
+
+
+def test_a_doppelganger_block_closes_its_triangles_and_averaging_finds_it() -> None:
+    graph = ring_scene(0)
+    _, verdicts = graph.outcome()
+    block = [v for pair_id, v in verdicts.items() if graph.labels[pair_id] == "doppelganger"]
+    # Most pairs of the block close every triangle they are in (the others share one with a
+    # random pair): voting alone could not find it, the loop around the building does.
+    assert np.median([v.consistent_share for v in block]) == 1
+    assert all(not v.kept and v.reason == ROTATION for v in block)
+    assert all(80 < v.rotation_error_deg < 100 for v in block)
+
+
+def random_view_graph(num_images: int, pair_share: float, wrong_share: float, seed: int):
+    """Random camera rotations; each pair present with ``pair_share``, and wrong (a random
+    rotation) with ``wrong_share``; true pairs with 1 degree of noise per axis."""
+    rng = np.random.default_rng(seed)
+    world_to_camera = Rotation.random(num_images, random_state=seed).as_matrix()
+    graph = LabelledGraph([], {})
+    for i, j in zip(*np.triu_indices(num_images, 1), strict=True):
+        if rng.random() < pair_share:
+            if rng.random() < wrong_share:
+                graph.add(i + 1, j + 1, random_rotation(rng), "random", rng.integers(30, 300))
+            else:
+                relative = perturbed(world_to_camera[j] @ world_to_camera[i].T, 1.0, rng)
+                graph.add(i + 1, j + 1, relative, "true", rng.integers(30, 300))
+    return graph
+
+
+def test_voting_cleans_a_graph_with_more_wrong_than_true_pairs() -> None:
+    """30 images and all 435 pairs, as on the held-out facade scene of issue 13, two thirds of
+    them wrong. Averaging all pairs without voting first cut 20 of the 142 true pairs here;
+    after voting, none."""
+    graph = random_view_graph(30, 1.0, 0.65, seed=1)
+    counts, _ = graph.outcome()
+    total = Counter(graph.labels.values())
+    assert total == {"true": 142, "random": 293}
+    assert counts == {("true", True): total["true"], ("random", False): total["random"]}
+
+
+def test_votes_report_triangles_and_errors() -> None:
+    """Five images, all pairs exact but one: it closes none of its 3 triangles, and each pair
+    that shares a triangle with it closes 2 of its 3."""
+    rng = np.random.default_rng(0)
+    world_to_camera = [random_rotation(rng) for _ in range(5)]
+    graph = LabelledGraph([], {})
+    for i in range(5):
+        for j in range(i + 1, 5):
+            wrong = (i, j) == (0, 1)
+            relative = random_rotation(rng) if wrong else world_to_camera[j] @ world_to_camera[i].T
+            graph.add(i + 1, j + 1, relative, "random" if wrong else "true")
+    _, verdicts = graph.outcome()
+    shares = {pair_id: v.consistent_share for pair_id, v in verdicts.items()}
+    wrong_id = pycolmap.image_pair_to_pair_id(1, 2)
+    assert {v.num_triangles for v in verdicts.values()} == {3}
+    assert shares[wrong_id] == 0
+    touching = [p.pair_id for p in graph.pairs if {p.image_id1, p.image_id2} & {1, 2}]
+    assert sorted(shares[p] for p in touching if p != wrong_id) == pytest.approx([2 / 3] * 6)
+    assert verdicts[wrong_id].reason == ROTATION
+    for pair in graph.pairs:
+        verdict = verdicts[pair.pair_id]
+        if pair.pair_id != wrong_id:
+            assert verdict.reason == CONSISTENT and verdict.rotation_error_deg < 1e-3
+            error = verdict.averaged_rotation @ pair.rotation.T
+            assert rotation_angle_deg(error) < 1e-3
+
+
+def two_landmarks(num_cross_pairs: int) -> LabelledGraph:
+    """Two landmarks of 5 images each, every pair inside one true, tied by random pairs from
+    image 1 to images 6, 7, ... of the other landmark."""
+    rng = np.random.default_rng(num_cross_pairs)
+    graph = LabelledGraph([], {})
+    for first in (1, 6):
+        world_to_camera = [random_rotation(rng) for _ in range(5)]
+        for a in range(5):
+            for b in range(a + 1, 5):
+                relative = world_to_camera[b] @ world_to_camera[a].T
+                graph.add(first + a, first + b, relative, "true")
+    for k in range(num_cross_pairs):
+        graph.add(1, 6 + k, random_rotation(rng), "cross")
+    return graph
+
+
+def test_several_pairs_between_landmarks_are_all_cut() -> None:
+    # Removing the worst one leaves the others on no cycle of what is kept, where no rotation
+    # can disagree with them; they are cut because their triangles contradicted them.
+    graph = two_landmarks(3)
+    counts, _ = graph.outcome()
+    assert counts == {("true", True): 20, ("cross", False): 3}
+
+
+def test_a_single_pair_between_landmarks_is_a_bridge_and_kept() -> None:
+    graph = two_landmarks(1)
+    counts, verdicts = graph.outcome()
+    assert counts == {("true", True): 20, ("cross", True): 1}
+    assert verdicts[pycolmap.image_pair_to_pair_id(1, 6)].reason == BRIDGE
+
+
+def test_invalid_pairs_and_options_are_reported() -> None:
+    identity = np.eye(3)
+    pair_id = pycolmap.image_pair_to_pair_id(1, 2)
+    with pytest.raises(GeometryError, match="stored order"):
+        GraphPair(pair_id, 2, 1, identity, 30)
+    with pytest.raises(GeometryError, match="rotation"):
+        GraphPair(pair_id, 1, 2, 2 * identity, 30)
+    with pytest.raises(GeometryError, match="confidence"):
+        GraphPair(pair_id, 1, 2, identity, 30, confidence=0)
+    pair = GraphPair(pair_id, 1, 2, identity, 30)
+    with pytest.raises(GeometryError, match="once"):
+        reject_inconsistent_pairs([pair, pair])
+    with pytest.raises(ConfigError, match="max_rotation_error_deg"):
+        GraphOptions(max_rotation_error_deg=0)
+    with pytest.raises(ConfigError, match="min_consistent_share"):
+        GraphOptions(min_consistent_share=1.5)
+    assert reject_inconsistent_pairs([]).verdicts == ()
+
+
+@pytest.mark.parametrize(
+    ("num_images", "pair_share"),
+    [(200, 0.5), (1000, 0.02)],
+    ids=["200 images, half of all pairs", "1000 images, 2 % of all pairs"],
+)
+def test_ten_thousand_pairs_take_seconds(num_images: int, pair_share: float) -> None:
+    """About 10,000 pairs, 30 % of them with random rotations: dense (170,000 triangles) and
+    sparse (1,300 triangles, so averaging does nearly all the work; with pycolmap's 5 L1
+    rounds instead of 20 it cut 114 true pairs here)."""
+    graph = random_view_graph(num_images, pair_share, 0.3, seed=0)
+    assert 9_500 < len(graph.pairs) < 10_500
+    start = time.perf_counter()
+    counts, _ = graph.outcome()
+    seconds = time.perf_counter() - start
+    total = Counter(graph.labels.values())
+    assert counts["random", False] >= 0.99 * total["random"]
+    assert counts["true", True] >= 0.999 * total["true"]
+    assert seconds < 60  # 3-4 s on two shared cores
+
+
+@dataclass(frozen=True)
+class UncalibratedScene:
+    database_path: Path
+    world_to_camera: list[np.ndarray]
+
+
+def uncalibrated_scene(path: Path) -> UncalibratedScene:
+    """10 images of 400 points, one pinhole camera whose true focal length is 2000 px while
+    the database holds COLMAP's guess (1.2 x 1024); geometries as verify writes them.
+
+    Not pycolmap.synthesize_dataset: its cameras all look exactly at the origin, and when the
+    optical axes meet in one point, F does not determine the focal length (calibrate_view_graph
+    moved the guess from 1229 to 1214 px for a true 2000 there). Here each camera looks at
+    its own point of the scene.
+    """
+    rng = np.random.default_rng(0)
+    width, height = 1024, 768
+    points = rng.uniform(-2, 2, (400, 3))
+    intrinsics = np.array([[2000.0, 0, width / 2], [0, 2000, height / 2], [0, 0, 1]])
+    camera = pycolmap.Camera(
+        camera_id=1,
+        model="SIMPLE_PINHOLE",
+        width=width,
+        height=height,
+        params=[1.2 * width, width / 2, height / 2],
+    )
+    world_to_camera, keypoints, visible = [], [], []
+    with pycolmap.Database.open(path) as database:
+        database.write_camera(camera, use_camera_id=True)
+        for i in range(10):
+            angle = np.pi * i / 10
+            centre = 8 * np.array([np.sin(angle), rng.uniform(-0.3, 0.3), -np.cos(angle)])
+            forward = rng.uniform(-1, 1, 3) - centre
+            forward /= np.linalg.norm(forward)
+            right = np.cross([0, -1, 0], forward)
+            right /= np.linalg.norm(right)
+            rotation = np.stack([right, np.cross(forward, right), forward])
+            projected = (points - centre) @ rotation.T @ intrinsics.T
+            pixels = projected[:, :2] / projected[:, 2:] + rng.normal(0, 0.5, (len(points), 2))
+            inside = (pixels > 0).all(axis=1) & (pixels < [width, height]).all(axis=1)
+            database.write_image(
+                pycolmap.Image(name=f"{i}.jpg", camera_id=1, image_id=i + 1), use_image_id=True
+            )
+            database.write_keypoints(i + 1, pixels.astype(np.float32))
+            world_to_camera.append(rotation)
+            keypoints.append(pixels)
+            visible.append(inside & (projected[:, 2] > 0))
+        for i in range(10):
+            for j in range(i + 1, 10):
+                shared = np.flatnonzero(visible[i] & visible[j])
+                matches = np.stack([shared, shared], axis=1).astype(np.uint32)
+                database.write_matches(i + 1, j + 1, matches)
+                geometry = estimate_geometry(camera, keypoints[i], camera, keypoints[j], matches)
+                database.write_two_view_geometry(i + 1, j + 1, geometry)
+    return UncalibratedScene(path, world_to_camera)
+
+
+def rotation_errors_deg(scene: UncalibratedScene, pairs: list[GraphPair]) -> np.ndarray:
+    truth = scene.world_to_camera
+    return np.array(
+        [
+            rotation_angle_deg(truth[p.image_id2 - 1] @ truth[p.image_id1 - 1].T @ p.rotation.T)
+            for p in pairs
+        ]
+    )
+
+
+def test_calibration_makes_rotations_fit_to_judge(tmp_path: Path) -> None:
+    scene = uncalibrated_scene(tmp_path / "database.db")
+    with ColmapDatabase(scene.database_path) as database:
+        pair_ids = database.verified_pair_ids()
+        stored = calibrated_pairs(database, pair_ids, GraphOptions(calibrate=False))
+        calibrated = calibrated_pairs(database, pair_ids)
+        camera = database.cameras()[1]
+        config = database.geometry(1, 2).config
+    assert len(stored) == len(calibrated) == 45
+    before, after = rotation_errors_deg(scene, stored), rotation_errors_deg(scene, calibrated)
+    assert not any(p.calibrated for p in stored) and all(p.calibrated for p in calibrated)
+    assert before.max() > 10  # the guessed focal bends some rotations by tens of degrees
+    assert after.max() < 2 and np.median(after) < np.median(before)
+    # Every pair is true: judged on the guessed rotations 10 of 45 are cut, calibrated none.
+    assert len(reject_inconsistent_pairs(stored).rejected_pair_ids) > 0
+    assert reject_inconsistent_pairs(calibrated).rejected_pair_ids == frozenset()
+    # The user's database keeps its guess: only the scratch copy is calibrated.
+    assert camera.params[0] == pytest.approx(1.2 * 1024) and not camera.has_prior_focal_length
+    assert config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+
+
+def test_pairs_read_from_a_database_carry_counts_and_confidences(tmp_path: Path) -> None:
+    scene = uncalibrated_scene(tmp_path / "database.db")
+    with ColmapDatabase(scene.database_path) as database:
+        first = min(database.verified_pair_ids())
+        pairs = calibrated_pairs(
+            database, [first, 12345], GraphOptions(calibrate=False), confidences={first: 0.5}
+        )
+        geometry = database.geometry(*pycolmap.pair_id_to_image_pair(first))
+    assert [p.pair_id for p in pairs] == [first]  # a pair without geometry is left out
+    assert pairs[0].num_inliers == len(geometry.inlier_matches)
+    assert pairs[0].confidence == 0.5
+    assert pairs[0].weight == pytest.approx(0.5 * np.sqrt(pairs[0].num_inliers))
+    np.testing.assert_allclose(pairs[0].rotation, geometry.cam2_from_cam1.rotation.matrix())
