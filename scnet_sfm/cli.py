@@ -115,6 +115,11 @@ VERIFY_FLAGS = (
         "reject a geometry random matches reach this likely (1: off)",
         float,
     ),
+    KeyFlag(
+        "--graph/--no-graph",
+        "use_graph",
+        "then reject the pairs the view graph contradicts (experimental, off by default)",
+    ),
 )
 RECONSTRUCT_FLAGS = (
     KeyFlag(
@@ -229,7 +234,8 @@ def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs,
         recording(rerun, spawn=spawn, name="scnet-sfm verify") as opened,
         pair_logger(opened, database, images, max_pairs=rerun_pairs) as on_pair,
     ):
-        report = verify_database(database, options, run, on_pair=on_pair)
+        on_graph = on_pair.graph if on_pair is not None else None
+        report = verify_database(database, options, run, on_pair=on_pair, on_graph=on_graph)
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 

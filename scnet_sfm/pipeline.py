@@ -117,7 +117,8 @@ def run(
     if verify_run.dry_run or verify_run.output is not None:
         raise ConfigError("dry_run and output do not apply inside run: it verifies its workspace")
     with pair_logger(recording, database, image_dir, max_pairs=rerun_pairs) as on_pair:
-        verification = verify_database(database, options.verify, verify_run, on_pair)
+        on_graph = on_pair.graph if on_pair is not None else None
+        verification = verify_database(database, options.verify, verify_run, on_pair, on_graph)
     verified_now = verification.pairs_verified + verification.pairs_rejected
     changed = bool(extraction.extracted or matching.matched or verified_now)
     reconstruction = reconstruct(

@@ -256,6 +256,7 @@ class PairLogger:
             raise VizError(f"max_pairs and max_lines must be >= 0, got {max_pairs}, {max_lines}")
         self.max_lines = max_lines
         self._rr = _import_rerun()
+        self._opened = opened
         self._stream = opened.stream
         self._infos = image_infos(database)
         self._images = ImageSource(image_dir, max_image_side)
@@ -277,6 +278,10 @@ class PairLogger:
         self._log_pair(item, logits, geometry)
         self._log_histogram()
         self.logged += 1
+
+    def graph(self, decision) -> None:
+        """``on_graph`` callback: the view graph, kept pairs green and rejected ones red."""
+        log_view_graph(self._opened, decision, {i: info.name for i, info in self._infos.items()})
 
     def finish(self) -> None:
         """Log the histogram of all scored pairs at the last pair's position."""
@@ -414,6 +419,45 @@ def _verify_view(rrb):
         row_shares=[3, 1],
         name="verify",
     )
+
+
+# --------------------------------------------------------------------------- view graph
+
+_KEPT_COLOR = (40, 200, 80)
+_REJECTED_COLOR = (230, 40, 40)
+
+
+def log_view_graph(opened: Recording, decision, names: dict[int, str]) -> None:
+    """The view-graph stage's decision: images as labelled nodes on a circle (in name order),
+    kept pairs as green edges and rejected pairs as red edges labelled with the reason."""
+    rr = _import_rerun()
+    ids = sorted({i for v in decision.verdicts for i in _pair_images(v.pair_id)}, key=names.get)
+    angles = 2 * math.pi * np.arange(len(ids)) / max(len(ids), 1)
+    position = dict(zip(ids, np.c_[np.sin(angles), -np.cos(angles)] * 100, strict=True))
+    stream = opened.stream
+    stream.log(
+        "verify/graph/images",
+        rr.Points2D([position[i] for i in ids], labels=[names[i] for i in ids], radii=1.5),
+        static=True,
+    )
+    for kept, path, color in ((True, "kept", _KEPT_COLOR), (False, "rejected", _REJECTED_COLOR)):
+        verdicts = [v for v in decision.verdicts if v.kept == kept]
+        strips = [[position[i] for i in _pair_images(v.pair_id)] for v in verdicts]
+        labels = None if kept else [v.reason for v in verdicts]
+        stream.log(
+            f"verify/graph/{path}",
+            rr.LineStrips2D(strips, colors=color, labels=labels, radii=0.4 if kept else 0.8),
+            static=True,
+        )
+    opened.add_view(
+        "view graph", lambda rrb: rrb.Spatial2DView(origin="verify/graph", name="view graph")
+    )
+
+
+def _pair_images(pair_id: int) -> tuple[int, int]:
+    import pycolmap
+
+    return pycolmap.pair_id_to_image_pair(pair_id)
 
 
 # --------------------------------------------------------------------------- reconstruction

@@ -143,3 +143,29 @@ def tiny_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
         loss.backward()
         optimizer.step()
     return save_weights(model.eval(), folder / "tiny.safetensors")
+
+
+def rrd_chunks(path: Path) -> list:
+    """The chunks of a rerun recording, read with rerun's own API."""
+    from rerun.chunk import RrdReader
+
+    return list(RrdReader(path).stream())
+
+
+def rrd_entities(path: Path) -> dict[str, set[str]]:
+    """Entity path -> component columns (``Archetype:field``) of a recording."""
+    found: dict[str, set[str]] = {}
+    for chunk in rrd_chunks(path):
+        names = chunk.to_record_batch().schema.names
+        found.setdefault(chunk.entity_path, set()).update(n for n in names if ":" in n)
+    return found
+
+
+def rrd_rows(path: Path, entity: str, column: str) -> list:
+    """Every logged value of one component column of one entity, in file order."""
+    values = []
+    for chunk in rrd_chunks(path):
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == entity and column in batch.schema.names:
+            values.extend(batch.column(column).to_pylist())
+    return values

@@ -11,6 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import rrd_entities, rrd_rows
 
 from scnet_sfm import match, pipeline
 from scnet_sfm import reconstruct as reconstruct_stage
@@ -93,30 +94,6 @@ def finished_run(image_dir, tiny_weights, tmp_path_factory):
             image_dir, workspace, fast_options(tiny_weights), opened, rerun_pairs=4, **QUIET_CPU
         )
     return workspace, report, rrd
-
-
-def rrd_entities(path: Path) -> dict[str, set[str]]:
-    """Entity path -> component columns (``Archetype:field``), read with rerun's own API."""
-    from rerun.chunk import RrdReader
-
-    found: dict[str, set[str]] = {}
-    for chunk in RrdReader(path).stream():
-        names = chunk.to_record_batch().schema.names
-        found.setdefault(chunk.entity_path, set()).update(n for n in names if ":" in n)
-    return found
-
-
-def rrd_rows(path: Path, entity: str, column: str) -> list:
-    """Every logged value of one component column of one entity."""
-    from rerun.chunk import RrdReader
-
-    rows = []
-    for chunk in RrdReader(path).stream():
-        if chunk.entity_path == entity:
-            batch = chunk.to_record_batch()
-            if column in batch.schema.names:
-                rows.extend(batch.column(column).to_pylist())
-    return rows
 
 
 # --------------------------------------------------------------------------- end to end

@@ -6,6 +6,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import rrd_chunks, rrd_entities, rrd_rows
 
 from scnet_sfm import viz
 from scnet_sfm.cli import main
@@ -17,31 +18,6 @@ pytest.importorskip("rerun")  # rerun-sdk needs Python >= 3.11
 @pytest.fixture(autouse=True)
 def _no_rerun_analytics(monkeypatch):
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
-
-
-def rrd_chunks(path):
-    from rerun.chunk import RrdReader
-
-    return list(RrdReader(path).stream())
-
-
-def entities(path) -> dict[str, set[str]]:
-    """Entity path -> component columns (``Archetype:field``)."""
-    found: dict[str, set[str]] = {}
-    for chunk in rrd_chunks(path):
-        names = chunk.to_record_batch().schema.names
-        found.setdefault(chunk.entity_path, set()).update(n for n in names if ":" in n)
-    return found
-
-
-def rows(path, entity: str, column: str) -> list:
-    """Every logged value of one column of one entity, in file order."""
-    values = []
-    for chunk in rrd_chunks(path):
-        batch = chunk.to_record_batch()
-        if chunk.entity_path == entity and column in batch.schema.names:
-            values.extend(batch.column(column).to_pylist())
-    return values
 
 
 def timeline(path, entity: str, name: str) -> list[int]:
@@ -89,7 +65,7 @@ def test_pairs_are_logged_with_images_matches_scores(scene_with_images, tiny_wei
     rrd = tmp_path / "verify.rrd"
     logger = verify_with_recording(scene, tiny_weights, rrd, images)
     assert logger.scored == logger.logged == 6  # 4 images: 6 pairs, all below the cap
-    found = entities(rrd)
+    found = rrd_entities(rrd)
     for entity, column in [
         ("/verify/pair/image", "EncodedImage:blob"),
         ("/verify/pair/frames", "Boxes2D:half_sizes"),
@@ -101,20 +77,20 @@ def test_pairs_are_logged_with_images_matches_scores(scene_with_images, tiny_wei
         ("/verify/info", "TextDocument:text"),
     ]:
         assert column in found[entity], entity
-    picture = decode_jpeg(rows(rrd, "/verify/pair/image", "EncodedImage:blob")[0][0])
+    picture = decode_jpeg(rrd_rows(rrd, "/verify/pair/image", "EncodedImage:blob")[0][0])
     camera = next(iter(scene.reconstruction.cameras.values()))
     assert picture.shape == (camera.height, 2 * camera.width, 3)  # side by side, 1024 px max
     with pycolmap.Database.open(scene.database_path) as database:
         counts = sorted(database.read_num_matches()[1])
-    keypoints = rows(rrd, "/verify/pair/keypoints", "Points2D:positions")
+    keypoints = rrd_rows(rrd, "/verify/pair/keypoints", "Points2D:positions")
     assert sorted(len(ends) // 2 for ends in keypoints) == counts  # both ends of every match
-    labels = rows(rrd, "/verify/pair/keypoints", "Points2D:labels")[0]
+    labels = rrd_rows(rrd, "/verify/pair/keypoints", "Points2D:labels")[0]
     assert len(labels) == len(keypoints[0]) and all(np.isfinite(float(x)) for x in labels)
-    inliers = rows(rrd, "/verify/pair/inliers", "LineStrips2D:strips")
-    rejected = rows(rrd, "/verify/pair/rejected", "LineStrips2D:strips")
+    inliers = rrd_rows(rrd, "/verify/pair/inliers", "LineStrips2D:strips")
+    rejected = rrd_rows(rrd, "/verify/pair/rejected", "LineStrips2D:strips")
     assert sum(len(strips) for strips in inliers) > sum(len(strips) for strips in rejected)
     # The final histogram counts every scored match.
-    (histogram,) = rows(rrd, "/verify/scores/all", "BarChart:values")[-1]
+    (histogram,) = rrd_rows(rrd, "/verify/scores/all", "BarChart:values")[-1]
     assert sum(histogram["buffer"]) == sum(counts)
 
 
@@ -123,8 +99,8 @@ def test_lines_are_capped_per_pair_keypoints_are_not(scene_with_images, tiny_wei
     rrd = tmp_path / "verify.rrd"
     verify_with_recording(scene, tiny_weights, rrd, images, max_lines=10)
     for entity in ("/verify/pair/inliers", "/verify/pair/rejected"):
-        assert max(len(strips) for strips in rows(rrd, entity, "LineStrips2D:strips")) <= 10
-    keypoints = rows(rrd, "/verify/pair/keypoints", "Points2D:positions")
+        assert max(len(strips) for strips in rrd_rows(rrd, entity, "LineStrips2D:strips")) <= 10
+    keypoints = rrd_rows(rrd, "/verify/pair/keypoints", "Points2D:positions")
     assert min(len(ends) for ends in keypoints) > 2 * 10
 
 
@@ -136,14 +112,14 @@ def test_large_databases_log_a_bounded_deterministic_sample(make_scene, tiny_wei
     assert timeline(tmp_path / "a.rrd", "/verify/pair/inliers", "pair") == [0, 6, 12, 18, 24]
     none = verify_with_recording(scene, tiny_weights, tmp_path / "b.rrd", max_pairs=0)
     assert none.logged == 0
-    found = entities(tmp_path / "b.rrd")
+    found = rrd_entities(tmp_path / "b.rrd")
     assert "/verify/pair/inliers" not in found and "/verify/scores/all" in found
 
 
 def test_without_images_matches_are_drawn_over_outlines(synthetic_scene, tiny_weights, tmp_path):
     rrd = tmp_path / "verify.rrd"
     verify_with_recording(synthetic_scene, tiny_weights, rrd, images=None, max_pairs=3)
-    found = entities(rrd)
+    found = rrd_entities(rrd)
     assert "/verify/pair/image" not in found
     assert "Boxes2D:half_sizes" in found["/verify/pair/frames"]
     assert "LineStrips2D:strips" in found["/verify/pair/inliers"]
@@ -156,7 +132,7 @@ def test_a_missing_image_leaves_its_half_black(scene_with_images, tiny_weights, 
         path.unlink()
     rrd = tmp_path / "verify.rrd"
     verify_with_recording(scene, tiny_weights, rrd, images, max_pairs=1)
-    picture = decode_jpeg(rows(rrd, "/verify/pair/image", "EncodedImage:blob")[0][0])
+    picture = decode_jpeg(rrd_rows(rrd, "/verify/pair/image", "EncodedImage:blob")[0][0])
     half = picture.shape[1] // 2
     assert picture[:, :half].max() > 100  # the first pair's first image is there
     assert picture[:, half:].max() < 20  # its second one is not
@@ -169,7 +145,7 @@ def test_verify_cli_writes_a_recording(scene_with_images, tiny_weights, tmp_path
     args += ["--no-backup", "--quiet", "--rerun", rrd, "--images", images, "--rerun-pairs", 2]
     result = CliRunner().invoke(main, [str(a) for a in args])
     assert result.exit_code == 0, result.output
-    assert len(rows(rrd, "/verify/pair/image", "EncodedImage:media_type")) == 2
+    assert len(rrd_rows(rrd, "/verify/pair/image", "EncodedImage:media_type")) == 2
 
 
 def test_inlier_mask_finds_geometry_inliers():
@@ -195,7 +171,7 @@ def test_reconstruction_is_logged_in_registration_order(scene_with_images, tmp_p
     rrd = tmp_path / "model.rrd"
     with viz.recording(rrd) as opened:
         viz.log_reconstruction(opened, reconstruction, images, name="0", max_image_side=256)
-    found = entities(rrd)
+    found = rrd_entities(rrd)
     cameras = sorted(
         e for e in found if e.startswith("/reconstruction/0/cameras/") and not e.endswith("/image")
     )
@@ -203,9 +179,9 @@ def test_reconstruction_is_logged_in_registration_order(scene_with_images, tmp_p
     for camera in cameras:
         assert {"Pinhole:image_from_camera", "Transform3D:quaternion"} <= found[camera]
         assert "EncodedImage:blob" in found[f"{camera}/image"]
-    (resolution,) = rows(rrd, cameras[0], "Pinhole:resolution")[0]
+    (resolution,) = rrd_rows(rrd, cameras[0], "Pinhole:resolution")[0]
     assert max(resolution) == 256
-    points = rows(rrd, "/reconstruction/0/points", "Points3D:positions")
+    points = rrd_rows(rrd, "/reconstruction/0/points", "Points3D:positions")
     assert sum(len(step) for step in points) == reconstruction.num_points3D()
     steps = [timeline(rrd, camera, "registration")[0] for camera in cameras]
     assert sorted(steps) == list(range(reconstruction.num_reg_images()))

@@ -56,6 +56,9 @@ class SceneOptions:
         building_size: (width, height, depth) of the building, in scene units.
         ring_radius: distance of the cameras from the building's centre.
         angle_jitter_deg: random change of each camera's angle on the ring.
+        aim_jitter: each camera looks at a point this far (at most, per axis) from the
+            building's centre. Cameras that all aim at one point leave the focal length
+            unobservable from the F matrices (view-graph calibration needs it).
         min_covisible_fraction: a pair truly overlaps when at least this share of either
             view's surface pixels is seen by the other.
         seed: the scene's textures, jitter and photometric changes depend on it alone.
@@ -68,6 +71,7 @@ class SceneOptions:
     building_size: tuple[float, float, float] = (8.0, 5.0, 8.0)
     ring_radius: float = 13.0
     angle_jitter_deg: float = 4.0
+    aim_jitter: float = 2.0
     min_covisible_fraction: float = 0.05
     seed: int = 0
     render: RenderOptions = field(default_factory=RenderOptions)
@@ -113,7 +117,7 @@ def building(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Pat
 
 
 def ring_views(options: SceneOptions, rng) -> list[View]:
-    """Cameras on a horizontal ring, looking at the building's centre."""
+    """Cameras on a horizontal ring, each looking at a point near the building's centre."""
     width, height = options.image_size
     focal = width / 2 / math.tan(math.radians(options.horizontal_fov_deg) / 2)
     K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
@@ -122,8 +126,10 @@ def ring_views(options: SceneOptions, rng) -> list[View]:
         jitter = rng.uniform(-1, 1) * options.angle_jitter_deg
         angle = math.radians(360.0 * index / options.num_views + jitter)
         center = options.ring_radius * np.array([math.sin(angle), 0.0, math.cos(angle)])
-        forward = -center / np.linalg.norm(center)
+        target = rng.uniform(-1, 1, size=3) * options.aim_jitter * np.array([1.0, 0.5, 1.0])
+        forward = (target - center) / np.linalg.norm(target - center)
         right = np.cross(np.array([0.0, 1.0, 0.0]), forward)
+        right /= np.linalg.norm(right)
         rotation = np.stack([right, np.cross(forward, right), forward])
         views.append(View(K, rotation, -rotation @ center))
     return views

@@ -16,8 +16,13 @@ Inlier modes:
 
 In both modes a geometry is kept only if chance could not have produced it: random matches would
 reach its inlier count with probability below ``max_chance_probability`` (see
-:func:`scnet_sfm.geometry.chance_log10_probability`). COLMAP's own floor is a fixed 15 inliers,
+:func:`scnet_sfm.two_view.chance_log10_probability`). COLMAP's own floor is a fixed 15 inliers,
 which hundreds of mutual-nearest-neighbour matches between unrelated images pass.
+
+Once every pair is decided (after a resumed run too), the view-graph stage
+(:mod:`scnet_sfm.verify.graph`) looks at the verified pairs together and rejects those whose
+relative rotation the rest of the graph contradicts: repeated facades and other doppelgangers
+that every pairwise test accepts. Its removals are written and journaled like any rejection.
 """
 
 from __future__ import annotations
@@ -39,13 +44,25 @@ from ..colmap import ColmapDatabase
 from ..device import resolve_device
 from ..errors import DatabaseError
 from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches
+from ..stages import quiet_colmap
 from .decide import decide
+from .graph import GraphDecision, GraphOptions, calibrated_pairs, reject_inconsistent_pairs
 from .options import MODES, VerifyOptions, VerifyRun
 from .predict import load_model, predict_logits
 
 PairCallback = Callable[[PairInput, np.ndarray, "pycolmap.TwoViewGeometry | None"], None]
+GraphCallback = Callable[[GraphDecision], None]
 
-__all__ = ["MODES", "PairCallback", "VerifyOptions", "VerifyReport", "VerifyRun", "verify_database"]
+__all__ = [
+    "MODES",
+    "GraphCallback",
+    "PairCallback",
+    "VerifyOptions",
+    "VerifyReport",
+    "VerifyRun",
+    "verify_database",
+    "verify_view_graph",
+]
 
 
 @dataclass
@@ -64,6 +81,9 @@ class VerifyReport:
     backup: str | None = None
     mode: str = "hybrid"
     device: str = "cpu"
+    graph_pairs: int = 0
+    graph_rejected: int = 0
+    graph_seconds: float = 0.0
 
     @property
     def pairs_per_second(self) -> float:
@@ -79,6 +99,12 @@ class VerifyReport:
             f"{self.pairs_skipped} skipped (already verified) of {self.pairs_total}; "
             f"{self.inliers} inliers of {self.matches} matches; "
             f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
+            + (
+                f"; the view graph rejected {self.graph_rejected} of {self.graph_pairs} "
+                f"verified pairs ({self.graph_seconds:.1f} s)"
+                if self.graph_pairs
+                else ""
+            )
             + (" (dry run: nothing written)" if self.dry_run else "")
         )
 
@@ -111,13 +137,15 @@ def verify_database(
     options: VerifyOptions | None = None,
     run: VerifyRun | None = None,
     on_pair: PairCallback | None = None,
+    on_graph: GraphCallback | None = None,
 ) -> VerifyReport:
     """Verify every matched pair of a COLMAP database with SC-Net. See the module docstring.
 
     ``options`` decide the pairs; ``run`` says how this run goes (device, batches, backup,
     dry run, output copy, progress).
 
-    ``on_pair(item, logits, geometry)`` is called for each scored pair (e.g. to log it to
+    ``on_pair(item, logits, geometry)`` is called for each scored pair and
+    ``on_graph(decision)`` once with the view-graph stage's decision (e.g. to log them to
     rerun). Input a user must fix raises DatabaseError / WeightsError before anything is
     written, and leaves the database byte-identical.
     """
@@ -142,6 +170,8 @@ def verify_database(
             colmap.reset_journal(target)
         with ColmapDatabase(target) as db:
             run_batches(db, model, options, run, device, report, on_pair)
+            if options.use_graph:
+                check_view_graph(db, options.graph, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
     return report
 
@@ -159,9 +189,8 @@ def run_batches(db, model, options, run, device, report, on_pair) -> None:
         for chunk_ids in batches(todo, run.batch_size):
             chunk = list(db.iter_pairs(chunk_ids))
             results = verify_chunk(model, reader, chunk, options, device, on_pair, pool)
-            if not run.dry_run:
-                items = [(p.image_id1, p.image_id2, g) for p, g in results]
-                colmap.append_journal(db.path, db.write_geometries(items))
+            # A dry run writes too, into its scratch copy, so the graph stage sees its pairs.
+            write_journaled(db, [(p.image_id1, p.image_id2, g) for p, g in results])
             for pair, geometry in results:
                 report.matches += len(pair.matches)
                 if geometry is None:
@@ -170,6 +199,53 @@ def run_batches(db, model, options, run, device, report, on_pair) -> None:
                     report.pairs_verified += 1
                     report.inliers += len(geometry.inlier_matches)
             progress.update(len(chunk_ids))
+
+
+def write_journaled(db: ColmapDatabase, items: list) -> None:
+    """One transaction, then its journal line: a kill in between only loses the line."""
+    colmap.append_journal(db.path, db.write_geometries(items))
+
+
+def check_view_graph(
+    db: ColmapDatabase, options: GraphOptions, batch_size: int, report, on_graph=None
+) -> GraphDecision:
+    """Reject the verified pairs the view graph contradicts, one journaled batch at a time."""
+    start = time.perf_counter()
+    with quiet_colmap():
+        pairs = calibrated_pairs(db, db.verified_pair_ids(), options)
+        decision = reject_inconsistent_pairs(pairs, options)
+    rejected = [pycolmap.pair_id_to_image_pair(v.pair_id) for v in decision.verdicts if not v.kept]
+    for chunk in batches(rejected, batch_size):
+        write_journaled(db, [(image_id1, image_id2, None) for image_id1, image_id2 in chunk])
+    report.graph_pairs = len(pairs)
+    report.graph_rejected = len(rejected)
+    report.graph_seconds = time.perf_counter() - start
+    if on_graph is not None:
+        on_graph(decision)
+    return decision
+
+
+def verify_view_graph(
+    path: str | Path,
+    options: GraphOptions | None = None,
+    run: VerifyRun | None = None,
+    on_graph: GraphCallback | None = None,
+) -> VerifyReport:
+    """The view-graph stage alone, on a database whose pairs are verified already (by
+    ``verify_database`` or by COLMAP): the same backup, dry-run and output rules."""
+    run = run or VerifyRun()
+    path = Path(path)
+    start = time.perf_counter()
+    colmap.check_database(path)
+    with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
+        target, backup = prepare_target(path, run, Path(scratch))
+        report = VerifyReport(
+            database=str(path if run.dry_run else target), dry_run=run.dry_run, backup=backup
+        )
+        with ColmapDatabase(target) as db:
+            check_view_graph(db, options or GraphOptions(), run.batch_size, report, on_graph)
+    report.seconds = time.perf_counter() - start
+    return report
 
 
 def verify_chunk(model, reader, chunk, options, device, on_pair, executor: ThreadPoolExecutor):

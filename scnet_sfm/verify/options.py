@@ -8,6 +8,7 @@ from pathlib import Path
 from ..device import check_device_name
 from ..errors import ConfigError
 from ..two_view import GeometryOptions
+from .graph import GraphOptions
 
 MODES = ("hybrid", "threshold")
 
@@ -27,6 +28,9 @@ class VerifyOptions:
         max_chance_probability: a geometry whose inlier count random matches would reach with
             at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).
             1e-10 per model leaves about 1e-6 after RANSAC's 10,000 hypotheses.
+        use_graph: run the view-graph stage once every pair is decided (``--graph``). Off by
+            default until it keeps every true pair of the benchmarks (docs/verification.md).
+        graph: the view-graph stage's options.
     """
 
     weights: Path | None = None
@@ -35,6 +39,8 @@ class VerifyOptions:
     prune_threshold: float = -2.0
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
     max_chance_probability: float = 1e-10
+    use_graph: bool = False
+    graph: GraphOptions = field(default_factory=GraphOptions)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -1,0 +1,120 @@
+"""The view-graph stage inside verify: it removes what the graph contradicts, journaled,
+counted in the report, and never touches raw matches."""
+
+from __future__ import annotations
+
+import pycolmap
+import pytest
+from click.testing import CliRunner
+from conftest import rrd_entities, rrd_rows
+from scipy.spatial.transform import Rotation
+
+from scnet_sfm.cli import main
+from scnet_sfm.colmap import ColmapDatabase, load_journal
+from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
+from scnet_sfm.verify.graph import GraphOptions
+
+# synthesize_dataset aims every camera at one point, which leaves focal lengths unobservable
+# from F (see docs/verification.md): judge the stored rotations as they are.
+NO_CALIBRATION = GraphOptions(calibrate=False)
+QUIET = VerifyRun(progress=False, backup=False)
+
+
+def plant_wrong_rotation(path, image_id1: int, image_id2: int) -> None:
+    """Turn one verified pair's relative rotation by 90 degrees: a doppelganger's geometry."""
+    with ColmapDatabase(path) as db:
+        geometry = db.geometry(image_id1, image_id2)
+        turn = pycolmap.Rotation3d(Rotation.from_euler("y", 90, degrees=True).as_quat())
+        geometry.cam2_from_cam1 = pycolmap.Rigid3d(
+            turn * geometry.cam2_from_cam1.rotation, geometry.cam2_from_cam1.translation
+        )
+        db.write_geometries([(image_id1, image_id2, geometry)])
+
+
+@pytest.fixture
+def verified(make_scene, tiny_weights):
+    scene = make_scene(num_cameras=3, images_per_camera=3, inlier_match_ratio=0.8)
+    verify_database(scene.database_path, VerifyOptions(weights=tiny_weights), QUIET)
+    return scene
+
+
+def wrong_pair(scene) -> int:
+    with ColmapDatabase(scene.database_path) as db:
+        return sorted(db.verified_pair_ids())[4]
+
+
+def raw_matches(path) -> dict[int, bytes]:
+    with ColmapDatabase(path) as db:
+        return {pair.pair_id: pair.matches.tobytes() for pair in db.iter_pairs(db.pair_ids())}
+
+
+def test_the_graph_removes_a_planted_wrong_pair_and_journals_it(verified):
+    path = verified.database_path
+    with ColmapDatabase(path) as db:
+        before = db.verified_pair_ids()
+    wrong = sorted(before)[4]
+    plant_wrong_rotation(path, *pycolmap.pair_id_to_image_pair(wrong))
+    raw = raw_matches(path)
+    decisions = []
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET, on_graph=decisions.append)
+    assert (report.graph_pairs, report.graph_rejected) == (len(before), 1)
+    assert set(decisions[0].rejected_pair_ids) == {wrong}
+    with ColmapDatabase(path) as db:
+        assert db.verified_pair_ids() == before - {wrong}
+    assert load_journal(path)[wrong].num_inliers == 0  # a resumed run counts it as rejected
+    assert raw_matches(path) == raw
+
+
+def test_a_consistent_graph_loses_nothing_and_verify_resumes_with_the_stage(verified, tiny_weights):
+    path = verified.database_path
+    with ColmapDatabase(path) as db:
+        before = db.verified_pair_ids()
+    options = VerifyOptions(weights=tiny_weights, use_graph=True, graph=NO_CALIBRATION)
+    report = verify_database(path, options, QUIET)  # every pair done: only the stage runs
+    assert report.pairs_skipped == report.pairs_total
+    assert (report.graph_pairs, report.graph_rejected) == (len(before), 0)
+    assert "the view graph rejected 0 of" in report.summary()
+    assert report.to_dict()["graph_rejected"] == 0
+
+
+def test_the_stage_is_off_unless_asked(verified, tiny_weights):
+    report = verify_database(verified.database_path, VerifyOptions(weights=tiny_weights), QUIET)
+    assert report.graph_pairs == 0 and "view graph" not in report.summary()
+
+
+def test_cli_graph_flag_and_dry_run(verified, tiny_weights):
+    path = verified.database_path
+    with ColmapDatabase(path) as db:
+        wrong = sorted(db.verified_pair_ids())[2]
+    plant_wrong_rotation(path, *pycolmap.pair_id_to_image_pair(wrong))
+    args = ["verify", str(path), "--weights", str(tiny_weights), "--graph", "--json", "--dry-run"]
+    args += ["--set", "graph.calibrate=false"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert '"graph_rejected": 1' in result.output
+    with ColmapDatabase(path) as db:
+        assert wrong in db.verified_pair_ids()  # a dry run changes nothing
+
+
+def test_view_graph_recording(verified, tmp_path):
+    pytest.importorskip("rerun")
+    from scnet_sfm import viz
+
+    rrd = tmp_path / "graph.rrd"
+    plant_wrong_rotation(
+        verified.database_path, *pycolmap.pair_id_to_image_pair(wrong_pair(verified))
+    )
+    with ColmapDatabase(verified.database_path) as db:
+        names = {image_id: image.name for image_id, image in db.images().items()}
+    with viz.recording(rrd) as opened:
+        verify_view_graph(
+            verified.database_path,
+            NO_CALIBRATION,
+            VerifyRun(progress=False, dry_run=True),
+            on_graph=lambda decision: viz.log_view_graph(opened, decision, names),
+        )
+    found = rrd_entities(rrd)
+    assert "Points2D:positions" in found["/verify/graph/images"]
+    assert "LineStrips2D:strips" in found["/verify/graph/kept"]
+    assert len(rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:strips")[0]) == 1
+    assert rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:labels")[0] == ["rotation"]
