@@ -589,16 +589,17 @@ def calibrated_pairs(
     user's database is only read. pycolmap estimates the focal length of every camera without
     a prior from all F matrices together (Fetzer et al., WACV 2020) and turns each F it can
     explain into an essential matrix (CALIBRATED); ``pycolmap.estimate_two_view_geometry_pose``
-    then decomposes it on the pair's inliers, as COLMAP's global mapper does. Its own pose
-    re-estimation (a RANSAC per pair) is off: 20x slower for the same rotations (1,035 pairs:
-    2.2 s against 0.1 s, median error 0.10 against 0.13 degrees). A pair it cannot calibrate
-    keeps its stored rotation with ``calibrated=False``.
+    then decomposes it on the pair's inliers, as COLMAP's global mapper does; a pair whose F
+    pycolmap finds inconsistent with the calibrated focal lengths (DEGENERATE) is posed from
+    its stored model with the calibrated cameras all the same, which is far closer to the truth
+    than the guessed focal's pose (a mix of both biases the averaged rotations: see
+    docs/verification.md). Its own pose re-estimation (a RANSAC per pair) is off: 20x slower
+    for the same rotations. A pair whose pose fails keeps its stored rotation with
+    ``calibrated=False``.
 
     F determines the focal length only where the optical axes do not all meet in one point.
     Where they do (a turntable, an orbit aimed at one spot, ``pycolmap.synthesize_dataset``),
-    pycolmap keeps about the guess and reports most pairs as calibrated all the same: on such
-    a scene with a true focal of 2000 px, it moved 1229 to 1214, and the graph then cut 56 of
-    120 true pairs.
+    pycolmap keeps about the guess and reports most pairs as calibrated all the same.
 
     Args:
         database: the open database (read only).
@@ -664,18 +665,19 @@ def _calibrated_rotations(
     images = database.images()
     rotations = {}
     for pair_id, result in zip(pair_ids, results, strict=True):
-        if result.config != _CALIBRATED:
-            continue  # DEGENERATE: F disagrees with the calibrated focal lengths
         image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
-        # The scratch geometry still holds the pose of the guessed focal; decompose the new E.
+        # DEGENERATE where F disagrees with the calibrated focal lengths (wide baselines, a
+        # plane): its stored model, posed with the calibrated cameras, is still far closer to
+        # the truth than the pose of the guessed focal. The scratch geometry holds that pose.
+        geometry = result if result.config == _CALIBRATED else geometries[pair_id]
         if pycolmap.estimate_two_view_geometry_pose(
             cameras[images[image_id1].camera_id],
             database.keypoints(image_id1),
             cameras[images[image_id2].camera_id],
             database.keypoints(image_id2),
-            result,
+            geometry,
         ):
-            rotations[pair_id] = result.cam2_from_cam1.rotation.matrix()
+            rotations[pair_id] = geometry.cam2_from_cam1.rotation.matrix()
     return rotations
 
 
