@@ -57,23 +57,47 @@ def load_weights(path: str | Path, device: str | torch.device = "cpu") -> SCNet:
     except ValueError as error:
         raise WeightsError(f"{path}: invalid model config ({error})") from None
     model = SCNet(config)
-    missing, unexpected = _key_mismatch(model, state)
-    if missing or unexpected or _shape_mismatch(model, state):
+    mismatch = _architecture_mismatch(model, state)
+    if mismatch:
         raise WeightsError(
-            f"{path} does not match the SC-Net architecture it declares "
-            f"({len(missing)} missing, {len(unexpected)} unexpected or mis-shaped tensors)"
+            f"{path} does not match the SC-Net architecture it declares ({mismatch})"
+        )
+    non_finite = [key for key, tensor in state.items() if not torch.isfinite(tensor).all()]
+    if non_finite:
+        # What a diverged training run saves: the network would score every match NaN.
+        raise WeightsError(
+            f"{path} holds NaN or infinite values in {len(non_finite)} tensor(s) "
+            f"({_first_keys(non_finite)}); use weights from before training diverged"
         )
     model.load_state_dict(state, strict=True)
     return model.to(device).eval()
 
 
-def _key_mismatch(model: SCNet, state: dict) -> tuple[set, set]:
-    expected = set(model.state_dict())
-    return expected - set(state), set(state) - expected
+def _architecture_mismatch(model: SCNet, state: dict) -> str:
+    """The keys that keep ``state`` from loading into ``model``, named; "" when it loads."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    misshaped = [
+        f"{key} {tuple(state[key].shape)} where the model has {tuple(tensor.shape)}"
+        for key, tensor in expected.items()
+        if key in state and state[key].shape != tensor.shape
+    ]
+    parts = [
+        f"{len(keys)} {kind}: {_first_keys(keys)}"
+        for kind, keys in (
+            ("missing", missing),
+            ("unexpected", unexpected),
+            ("mis-shaped", misshaped),
+        )
+        if keys
+    ]
+    return "; ".join(parts)
 
 
-def _shape_mismatch(model: SCNet, state: dict) -> list[str]:
-    return [k for k, v in model.state_dict().items() if k in state and state[k].shape != v.shape]
+def _first_keys(keys: list[str], shown: int = 3) -> str:
+    more = f", ... ({len(keys) - shown} more)" if len(keys) > shown else ""
+    return ", ".join(keys[:shown]) + more
 
 
 def default_weights_path() -> Path | None:

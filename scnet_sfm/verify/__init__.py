@@ -33,7 +33,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +46,13 @@ from ..errors import DatabaseError
 from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches
 from ..stages import quiet_colmap
 from .decide import decide
-from .graph import GraphDecision, GraphOptions, calibrated_pairs, reject_inconsistent_pairs
+from .graph import (
+    GraphDecision,
+    GraphOptions,
+    read_view_graph,
+    reject_inconsistent_pairs,
+    reverify_rejected,
+)
 from .options import MODES, VerifyOptions, VerifyRun
 from .predict import load_model, predict_logits
 
@@ -83,6 +89,7 @@ class VerifyReport:
     device: str = "cpu"
     graph_pairs: int = 0
     graph_rejected: int = 0
+    graph_reverified: int = 0
     graph_seconds: float = 0.0
 
     @property
@@ -95,18 +102,25 @@ class VerifyReport:
 
     def summary(self) -> str:
         return (
-            f"{self.pairs_verified} pairs verified, {self.pairs_rejected} rejected, "
+            f"{counted(self.pairs_verified, 'pair')} verified, {self.pairs_rejected} rejected, "
             f"{self.pairs_skipped} skipped (already verified) of {self.pairs_total}; "
-            f"{self.inliers} inliers of {self.matches} matches; "
+            f"{counted(self.inliers, 'inlier')} of {counted(self.matches, 'match')}; "
             f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
             + (
-                f"; the view graph rejected {self.graph_rejected} of {self.graph_pairs} "
-                f"verified pairs ({self.graph_seconds:.1f} s)"
+                f"; the view graph rejected {self.graph_rejected} of "
+                f"{counted(self.graph_pairs, 'verified pair')} ({self.graph_seconds:.1f} s)"
                 if self.graph_pairs
                 else ""
             )
             + (" (dry run: nothing written)" if self.dry_run else "")
         )
+
+
+def counted(count: int, noun: str) -> str:
+    """``1 pair``, ``2 pairs``, ``1 match``, ``2 matches``."""
+    if count == 1:
+        return f"{count} {noun}"
+    return f"{count} {noun}{'es' if noun.endswith('ch') else 's'}"
 
 
 def prepare_target(path: Path, run: VerifyRun, scratch: Path) -> tuple[Path, str | None]:
@@ -171,7 +185,7 @@ def verify_database(
         with ColmapDatabase(target) as db:
             run_batches(db, model, options, run, device, report, on_pair)
             if options.use_graph:
-                check_view_graph(db, options.graph, run.batch_size, report, on_graph)
+                check_view_graph(db, options, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
     return report
 
@@ -207,18 +221,28 @@ def write_journaled(db: ColmapDatabase, items: list) -> None:
 
 
 def check_view_graph(
-    db: ColmapDatabase, options: GraphOptions, batch_size: int, report, on_graph=None
+    db: ColmapDatabase, options: VerifyOptions, batch_size: int, report, on_graph=None
 ) -> GraphDecision:
-    """Reject the verified pairs the view graph contradicts, one journaled batch at a time."""
+    """Reject the verified pairs the view graph contradicts, one journaled batch at a time; a
+    rejected pair whose matches hold a minority that agrees with the graph gets that geometry
+    instead (:func:`scnet_sfm.verify.graph.reverify_rejected`)."""
     start = time.perf_counter()
     with quiet_colmap():
-        pairs = calibrated_pairs(db, db.verified_pair_ids(), options)
-        decision = reject_inconsistent_pairs(pairs, options)
-    rejected = [pycolmap.pair_id_to_image_pair(v.pair_id) for v in decision.verdicts if not v.kept]
-    for chunk in batches(rejected, batch_size):
-        write_journaled(db, [(image_id1, image_id2, None) for image_id1, image_id2 in chunk])
-    report.graph_pairs = len(pairs)
-    report.graph_rejected = len(rejected)
+        graph = read_view_graph(db, db.verified_pair_ids(), options.graph)
+        decision = reject_inconsistent_pairs(graph.pairs, options.graph)
+        recovered = reverify_rejected(
+            db, graph, decision, options.geometry, options.max_chance_probability, options.graph
+        )
+    items = [
+        (*pycolmap.pair_id_to_image_pair(v.pair_id), recovered.get(v.pair_id))
+        for v in decision.verdicts
+        if not v.kept
+    ]
+    for chunk in batches(items, batch_size):
+        write_journaled(db, chunk)
+    report.graph_pairs = len(graph.pairs)
+    report.graph_rejected = len(items) - len(recovered)
+    report.graph_reverified = len(recovered)
     report.graph_seconds = time.perf_counter() - start
     if on_graph is not None:
         on_graph(decision)
@@ -230,10 +254,14 @@ def verify_view_graph(
     options: GraphOptions | None = None,
     run: VerifyRun | None = None,
     on_graph: GraphCallback | None = None,
+    *,
+    rule: VerifyOptions | None = None,
 ) -> VerifyReport:
     """The view-graph stage alone, on a database whose pairs are verified already (by
-    ``verify_database`` or by COLMAP): the same backup, dry-run and output rules."""
+    ``verify_database`` or by COLMAP): the same backup, dry-run and output rules. ``rule``
+    gives the estimation options and chance test that re-verified pairs pass."""
     run = run or VerifyRun()
+    rule = replace(rule or VerifyOptions(), graph=options or GraphOptions())
     path = Path(path)
     start = time.perf_counter()
     colmap.check_database(path)
@@ -243,7 +271,7 @@ def verify_view_graph(
             database=str(path if run.dry_run else target), dry_run=run.dry_run, backup=backup
         )
         with ColmapDatabase(target) as db:
-            check_view_graph(db, options or GraphOptions(), run.batch_size, report, on_graph)
+            check_view_graph(db, rule, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
     return report
 
