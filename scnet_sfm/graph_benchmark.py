@@ -1,0 +1,617 @@
+"""The view-graph benchmark (issue 13): what the graph stage removes, what it keeps, and what
+the mappers make of it, for COLMAP, pairwise scnet-sfm and both with the graph stage.
+
+``pipelines/bench_graph.py`` is a thin driver over this module. Per scene
+(:class:`BenchScene`: a rendered doppelganger scene, the Photo Tourism mix, a Strecha scene),
+:func:`raw_databases` makes and caches the raw matches (``ratio``: COLMAP's ratio test and
+cross check; ``mnn``: mutual nearest neighbours). Each raw database is verified by every method
+of :data:`METHODS` on a fresh copy:
+
+- ``colmap``: COLMAP's verification (``baselines.colmap_verification``);
+- ``scnet``: ``verify_database`` pairwise (``use_graph=False``);
+- ``scnet+graph``: ``verify_database`` with the view-graph stage (``use_graph=True``);
+- ``colmap+graph``: COLMAP's verification, then ``verify_view_graph``: what the stage gives
+  COLMAP alone.
+
+Figures (:class:`MethodResult`), pair labels by scene kind:
+
+- wrong pairs: verified pairs whose inlier precision against the ground truth is below
+  ``EvaluateOptions.bad_precision`` (evaluate's bad-pair rule; rendered and Strecha scenes),
+  or verified pairs of two different landmarks (Photo Tourism, :func:`landmark_of`);
+- true pairs kept: verified pairs that are true (the renderer's ``pairs.json``; every Strecha
+  pair; same-landmark Photo Tourism pairs) and not wrong;
+- both are shown against COLMAP's on the same raw database (:func:`results_table`);
+- pose AUC@5 where there is ground truth, the graph stage's seconds, and per mapper
+  (incremental and global) the registered images of the largest model and, with ground truth,
+  its median / max camera-centre error after a Sim(3) alignment. A database that cannot be
+  mapped gets its reason in place of a model.
+
+Every (scene, matching, method) result is cached as JSON under ``<work>/results/`` (written
+whole, so a kill leaves none half-written) and reused while its :func:`cache_key` matches:
+a re-run after a kill only does what is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from . import baselines, colmap
+from . import evaluate as ev
+from .errors import ConfigError, ScnetError
+from .extract import ExtractionOptions, extract_features
+from .match import MatchingOptions
+from .reconstruct import MAPPERS, ReconstructOptions
+from .two_view import GeometryOptions
+from .verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
+from .verify.graph import GraphOptions
+
+KINDS = ("rendered", "phototourism", "strecha")
+MATCHINGS = ("ratio", "mnn")
+METHODS = ("colmap", "scnet", "scnet+graph", "colmap+graph")
+_LANDMARK = re.compile(r"^(.+?)_\d+(?:_|$)")
+
+
+# --------------------------------------------------------------------------- scenes and labels
+
+
+def landmark_of(name: str) -> str:
+    """The landmark of a Photo Tourism photo: its file name before the first ``_<digits>``
+    part (``piazza_san_marco_06795901_3725050516.jpg`` -> ``piazza_san_marco``); a name
+    without one is its own landmark (its stem)."""
+    stem = Path(name).name.rsplit(".", 1)[0] if "." in Path(name).name else Path(name).name
+    found = _LANDMARK.match(stem)
+    return found.group(1) if found else stem
+
+
+@dataclass(frozen=True)
+class BenchScene:
+    """One scene of the benchmark.
+
+    Attributes:
+        name: unique name (the cache folders are named after it).
+        kind: one of :data:`KINDS`; says how pairs are labelled.
+        image_dir: the images.
+        gt_path: gt.json (rendered, Strecha); None for Photo Tourism.
+        true_pairs: the image-name pairs that truly overlap (sorted tuples); None: every pair
+            is true (Strecha) or the landmarks say (Photo Tourism).
+        extraction: SIFT extraction settings.
+    """
+
+    name: str
+    kind: str
+    image_dir: Path
+    gt_path: Path | None = None
+    true_pairs: frozenset[tuple[str, str]] | None = None
+    extraction: ExtractionOptions = field(default_factory=ExtractionOptions)
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ConfigError(f"scene kind must be one of {KINDS}, got {self.kind!r}")
+        if self.kind != "phototourism" and self.gt_path is None:
+            raise ConfigError(f"a {self.kind} scene needs gt.json")
+
+    def is_true_pair(self, name1: str, name2: str) -> bool:
+        if self.kind == "phototourism":
+            return landmark_of(name1) == landmark_of(name2)
+        if self.true_pairs is None:
+            return True
+        return tuple(sorted((name1, name2))) in self.true_pairs
+
+
+def rendered_scene(work: Path, seed: int, num_threads: int = -1, options=None) -> BenchScene:
+    """The doppelganger scene of ``seed`` (``data.doppelganger.write_scene``), rendered once
+    into ``<work>/scenes/rendered-<seed>`` (under a temporary name until complete)."""
+    from .data.doppelganger import PAIRS_NAME, SceneOptions, write_scene
+
+    options = options or SceneOptions(seed=seed)
+    folder = work / "scenes" / f"rendered-{seed}"
+    if not (folder / PAIRS_NAME).is_file():
+        partial = folder.with_name(f"{folder.name}.partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        write_scene(partial, options)
+        shutil.rmtree(folder, ignore_errors=True)
+        partial.replace(folder)
+    true_pairs = frozenset(tuple(p) for p in json.loads((folder / PAIRS_NAME).read_text()))
+    return BenchScene(
+        f"rendered-{seed}",
+        "rendered",
+        folder / "images",
+        folder / "gt.json",
+        true_pairs,
+        ExtractionOptions(single_camera=True, device="cpu", num_threads=num_threads),
+    )
+
+
+def phototourism_scene(
+    image_dir: Path, max_image_size: int = 1024, num_threads: int = -1
+) -> BenchScene:
+    """The Photo Tourism mix: one camera per photo, images downscaled to ``max_image_size``."""
+    extraction = ExtractionOptions(
+        max_image_size=max_image_size, device="cpu", num_threads=num_threads
+    )
+    return BenchScene("phototourism", "phototourism", Path(image_dir), extraction=extraction)
+
+
+def strecha_scenes(root: Path, num_threads: int = -1) -> list[BenchScene]:
+    """Every scene folder (images/ + gt.json) under ``root``, at full size, one camera each."""
+    folders = sorted(
+        p for p in Path(root).iterdir() if (p / "gt.json").is_file() and (p / "images").is_dir()
+    )
+    if not folders:
+        raise ConfigError(f"no scene folder with images/ and gt.json under {root}")
+    extraction = ExtractionOptions(single_camera=True, device="cpu", num_threads=num_threads)
+    return [
+        BenchScene(p.name, "strecha", p / "images", p / "gt.json", extraction=extraction)
+        for p in folders
+    ]
+
+
+@dataclass(frozen=True)
+class PairCounts:
+    """Verified pairs of one database, by label.
+
+    Attributes:
+        verified: pairs with a verified geometry.
+        wrong: verified pairs that are wrong (see the module docstring).
+        true_kept: verified pairs that are true and not wrong.
+    """
+
+    verified: int
+    wrong: int
+    true_kept: int
+
+
+def count_labelled(
+    verified: Iterable[tuple[str, str]], is_true: Callable[[str, str], bool]
+) -> PairCounts:
+    """Counts from labels alone: a verified pair is wrong where ``is_true`` says it is not."""
+    labels = [is_true(a, b) for a, b in verified]
+    return PairCounts(len(labels), labels.count(False), labels.count(True))
+
+
+def count_predictions(
+    predictions: Iterable[ev.PairPrediction],
+    is_true: Callable[[str, str], bool],
+    bad_precision: float = ev.EvaluateOptions().bad_precision,
+) -> PairCounts:
+    """Counts against the ground truth: a verified pair is wrong when its inlier precision is
+    below ``bad_precision`` (evaluate's bad pairs); a true pair is kept when verified, not
+    wrong and ``is_true``."""
+    verified = [p for p in predictions if p.verified]
+    wrong = [p.precision < bad_precision for p in verified]
+    kept = sum(
+        not bad and is_true(p.image1, p.image2) for p, bad in zip(verified, wrong, strict=True)
+    )
+    return PairCounts(len(verified), sum(wrong), kept)
+
+
+def verified_pair_names(database: Path) -> list[tuple[str, str]]:
+    """The image-name pairs with a verified geometry (read-only)."""
+    import pycolmap
+
+    with colmap.open_read_only(database) as reader:
+        names = {image_id: name for image_id, (name, _) in reader.images().items()}
+        pair_ids = sorted(reader.inlier_matches())
+    pairs = [pycolmap.pair_id_to_image_pair(pair_id) for pair_id in pair_ids]
+    return [(names[id1], names[id2]) for id1, id2 in pairs]
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class MappingResult:
+    """One mapper on one verified database.
+
+    Attributes:
+        mapper: incremental or global.
+        images: images in the database.
+        registered: registered images of the largest model (0: no model).
+        centre_error_median, centre_error_max: ground-truth units after Sim(3) alignment;
+            None without ground truth or a model.
+        seconds: mapping wall time.
+        failure: why there is no model ("" when there is one).
+    """
+
+    mapper: str
+    images: int
+    registered: int = 0
+    centre_error_median: float | None = None
+    centre_error_max: float | None = None
+    seconds: float = 0.0
+    failure: str = ""
+
+
+@dataclass(frozen=True)
+class MethodResult:
+    """One (scene, matching, method) of the benchmark.
+
+    Attributes:
+        counts: verified / wrong / true kept pairs.
+        auc5: pose AUC@5 in percent; None without ground truth.
+        verify_seconds: verification wall time (the graph stage included).
+        graph_seconds: the graph stage's time; None for methods without it.
+        graph_rejected: pairs the graph stage rejected; None for methods without it.
+        mappings: one per mapper.
+        key: :func:`cache_key` of the settings it was made with.
+    """
+
+    scene: str
+    kind: str
+    matching: str
+    method: str
+    counts: PairCounts
+    auc5: float | None
+    verify_seconds: float
+    graph_seconds: float | None
+    graph_rejected: int | None
+    mappings: tuple[MappingResult, ...]
+    key: str = ""
+
+    def to_dict(self) -> dict:
+        return ev.to_json(asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> MethodResult:
+        # to_json writes infinite centre errors (under 3 aligned images) as null: None here.
+        mappings = tuple(MappingResult(**m) for m in data["mappings"])
+        return cls(**{**data, "counts": PairCounts(**data["counts"]), "mappings": mappings})
+
+    def mapping(self, mapper: str) -> MappingResult | None:
+        return next((m for m in self.mappings if m.mapper == mapper), None)
+
+
+# --------------------------------------------------------------------------- the run
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """Settings of one benchmark run.
+
+    Attributes:
+        work: raw-database cache, verified copies, models and per-result caches.
+        weights: SC-Net weights (None: the shipped ones).
+        device: SC-Net device.
+        num_threads: threads of pycolmap and OpenCV.
+        geometry: estimation options of every method (fixed RANSAC seed).
+        graph: the view-graph stage's options.
+        matchings: raw-match variants, of :data:`MATCHINGS`.
+        methods: methods, of :data:`METHODS`.
+        mappers: mappers, of ``reconstruct.MAPPERS``.
+    """
+
+    work: Path
+    weights: Path | None = None
+    device: str = "auto"
+    num_threads: int = 2
+    geometry: GeometryOptions = field(default_factory=GeometryOptions)
+    graph: GraphOptions = field(default_factory=GraphOptions)
+    matchings: tuple[str, ...] = MATCHINGS
+    methods: tuple[str, ...] = METHODS
+    mappers: tuple[str, ...] = MAPPERS
+
+    def __post_init__(self) -> None:
+        for name, chosen, known in (
+            ("matching", self.matchings, MATCHINGS),
+            ("method", self.methods, METHODS),
+            ("mapper", self.mappers, MAPPERS),
+        ):
+            unknown = [value for value in chosen if value not in known]
+            if unknown:
+                raise ConfigError(f"unknown {name} {unknown}; known: {list(known)}")
+
+
+def cache_key(options: BenchOptions) -> str:
+    """What a cached result depends on apart from its scene, matching and method."""
+    weights = options.weights.name if options.weights else "shipped"
+    return f"weights={weights} seed={options.geometry.random_seed} graph={options.graph!r}"
+
+
+def raw_databases(scene: BenchScene, options: BenchOptions) -> dict[str, Path]:
+    """The cached raw-match database of each matching variant, built when missing."""
+    cache = options.work / "raw" / scene.name
+    cache.mkdir(parents=True, exist_ok=True)
+    features = baselines.build_once(
+        cache / "features.db",
+        lambda p: extract_features(p, scene.image_dir, scene.extraction, progress=False),
+    )
+    threads = options.num_threads
+    variants = {
+        "ratio": MatchingOptions(device="cpu", num_threads=threads),
+        "mnn": MatchingOptions(mutual_nn=True, device="cpu", num_threads=threads),
+    }
+    return {
+        variant: baselines.build_once(
+            cache / f"{variant}.db",
+            lambda p, m=variants[variant]: baselines.matched_copy(features, p, m),
+        )
+        for variant in options.matchings
+    }
+
+
+def verify_method(method: str, database: Path, options: BenchOptions):
+    """Verify ``database`` in place with ``method``; returns the graph stage's report (None
+    for methods without it)."""
+    run = VerifyRun(
+        device=options.device, num_threads=options.num_threads, backup=False, progress=False
+    )
+    if method in ("colmap", "colmap+graph"):
+        baselines.colmap_verification(database, options.geometry, options.num_threads)
+        if method == "colmap+graph":
+            return verify_view_graph(database, options.graph, run)
+        return None
+    verify = VerifyOptions(
+        weights=options.weights,
+        geometry=options.geometry,
+        use_graph=method == "scnet+graph",
+        graph=options.graph,
+    )
+    report = verify_database(database, verify, run)
+    return report if verify.use_graph else None
+
+
+def map_database(
+    database: Path, scene: BenchScene, mapper: str, gt: ev.GroundTruth | None, threads: int
+) -> MappingResult:
+    """The largest model of one mapper, scored against ``gt`` where there is one; a database
+    that cannot be mapped gets the reason instead (the benchmark goes on)."""
+    with colmap.open_read_only(database) as reader:
+        images = len(reader.images())
+    output = database.with_name(f"{database.stem}-{mapper}")
+    start = time.perf_counter()
+    try:
+        mapped = baselines.map_largest(
+            database,
+            scene.image_dir,
+            output,
+            ReconstructOptions(mapper=mapper, num_threads=threads),
+        )
+    except (ScnetError, RuntimeError, ValueError) as error:  # pycolmap raises RuntimeError
+        return MappingResult(
+            mapper,
+            images,
+            seconds=time.perf_counter() - start,
+            failure=f"{type(error).__name__}: {error}",
+        )
+    if mapped.reconstruction is None:
+        return MappingResult(mapper, images, seconds=mapped.seconds, failure=mapped.reason)
+    registered = mapped.reconstruction.num_reg_images()
+    if gt is None:
+        return MappingResult(mapper, images, registered, seconds=mapped.seconds)
+    scores = ev.evaluate_reconstruction(mapped.reconstruction, gt)
+    return MappingResult(
+        mapper,
+        images,
+        registered,
+        scores.centre_error_median,
+        scores.centre_error_max,
+        mapped.seconds,
+    )
+
+
+def run_method(
+    scene: BenchScene,
+    matching: str,
+    raw: Path,
+    method: str,
+    options: BenchOptions,
+    gt: ev.GroundTruth | None,
+) -> MethodResult:
+    """One method on a fresh copy of one raw database: verify, count, evaluate, map."""
+    database = options.work / "runs" / scene.name / matching / f"{method}.db"
+    database.parent.mkdir(parents=True, exist_ok=True)
+    colmap.fresh_copy(raw, database)
+    start = time.perf_counter()
+    report = verify_method(method, database, options)
+    verify_seconds = time.perf_counter() - start
+    auc5 = None
+    if gt is None:
+        counts = count_labelled(verified_pair_names(database), scene.is_true_pair)
+    else:
+        evaluation = ev.evaluate_database(database, gt, raw_path=raw)
+        counts = count_predictions(evaluation.predictions, scene.is_true_pair)
+        auc5 = evaluation.pairs.auc[5.0]
+    mappings = tuple(
+        map_database(database, scene, mapper, gt, options.num_threads) for mapper in options.mappers
+    )
+    return MethodResult(
+        scene.name,
+        scene.kind,
+        matching,
+        method,
+        counts,
+        auc5,
+        verify_seconds,
+        None if report is None else report.graph_seconds,
+        None if report is None else report.graph_rejected,
+        mappings,
+        cache_key(options),
+    )
+
+
+def result_path(work: Path, scene: str, matching: str, method: str) -> Path:
+    return work / "results" / scene / matching / f"{method}.json"
+
+
+def read_cached(path: Path, key: str) -> MethodResult | None:
+    """A cached result made with the same settings (``key``), else None."""
+    try:
+        result = MethodResult.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return result if result.key == key else None
+
+
+def write_cached(path: Path, result: MethodResult) -> None:
+    """Write whole or not at all (a temporary file, then a rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f"{path.name}.partial")
+    partial.write_text(json.dumps(result.to_dict(), indent=1))
+    partial.replace(path)
+
+
+def run_scene(
+    scene: BenchScene,
+    options: BenchOptions,
+    log: Callable[[str], None] = lambda _: None,
+    run: Callable[..., MethodResult] = run_method,
+) -> list[MethodResult]:
+    """Every matching and method on one scene, each result from its cache where it has one."""
+    gt = ev.load_ground_truth(scene.gt_path) if scene.gt_path else None
+    key = cache_key(options)
+    results = []
+    databases = None
+    for matching in options.matchings:
+        for method in options.methods:
+            path = result_path(options.work, scene.name, matching, method)
+            result = read_cached(path, key)
+            if result is None:
+                databases = databases or raw_databases(scene, options)
+                result = run(scene, matching, databases[matching], method, options, gt)
+                write_cached(path, result)
+                log(f"{scene.name} {matching} {method}: {short(result)}")
+            else:
+                log(f"{scene.name} {matching} {method}: cached")
+            results.append(result)
+    return results
+
+
+def run_benchmark(
+    scenes: Sequence[BenchScene],
+    options: BenchOptions,
+    log: Callable[[str], None] = lambda _: None,
+) -> list[MethodResult]:
+    """Every scene in turn (:func:`run_scene`); ``<work>/results.json`` holds all results."""
+    names = [scene.name for scene in scenes]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"scene names must be unique, got {names}")
+    results = []
+    for scene in scenes:
+        results += run_scene(scene, options, log)
+        write_results(options.work / "results.json", results)
+    return results
+
+
+def write_results(path: Path, results: Sequence[MethodResult]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps([r.to_dict() for r in results], indent=1))
+
+
+# --------------------------------------------------------------------------- the table
+
+
+def short(result: MethodResult) -> str:
+    c = result.counts
+    maps = ", ".join(f"{m.mapper} {_registered(m)}" for m in result.mappings)
+    return f"{c.verified} verified, {c.wrong} wrong, {c.true_kept} true; {maps}"
+
+
+def _share(value: int, reference: int | None) -> str:
+    if reference is None:
+        return str(value)
+    percent = f" ({100 * value / reference:.0f} %)" if reference else ""
+    return f"{value} / {reference}{percent}"
+
+
+def _registered(mapping: MappingResult | None) -> str:
+    if mapping is None:
+        return "-"
+    if mapping.failure:
+        return "failed"
+    return f"{mapping.registered}/{mapping.images}"
+
+
+def _errors(mapping: MappingResult | None) -> str:
+    if mapping is None or mapping.failure or mapping.centre_error_median is None:
+        return "-"
+    high = mapping.centre_error_max
+    return f"{mapping.centre_error_median:.3g} / {'inf' if high is None else f'{high:.3g}'}"
+
+
+TABLE_COLUMNS = (
+    "scene",
+    "matching",
+    "method",
+    "verified",
+    "wrong / COLMAP's",
+    "true kept / COLMAP's",
+    "AUC@5",
+    "graph cut",
+    "graph s",
+    "verify s",
+    "incr. reg",
+    "incr. err med / max",
+    "global reg",
+    "global err med / max",
+)
+
+
+def results_table(results: Sequence[MethodResult]) -> str:
+    """One markdown table; wrong and true pairs against COLMAP's on the same raw database."""
+    colmap_counts = {(r.scene, r.matching): r.counts for r in results if r.method == "colmap"}
+    lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
+    for r in results:
+        reference = colmap_counts.get((r.scene, r.matching))
+        incremental, global_ = r.mapping("incremental"), r.mapping("global")
+        cells = [
+            r.scene,
+            r.matching,
+            r.method,
+            str(r.counts.verified),
+            _share(r.counts.wrong, reference and reference.wrong),
+            _share(r.counts.true_kept, reference and reference.true_kept),
+            "-" if r.auc5 is None else f"{r.auc5:.1f}",
+            "-" if r.graph_rejected is None else str(r.graph_rejected),
+            "-" if r.graph_seconds is None else f"{r.graph_seconds:.2f}",
+            f"{r.verify_seconds:.1f}",
+            _registered(incremental),
+            _errors(incremental),
+            _registered(global_),
+            _errors(global_),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def failures(results: Sequence[MethodResult]) -> list[str]:
+    """One line per mapping that made no model, with its reason."""
+    return [
+        f"{r.scene} {r.matching} {r.method} {m.mapper}: {m.failure}"
+        for r in results
+        for m in r.mappings
+        if m.failure
+    ]
+
+
+__all__ = [
+    "KINDS",
+    "MATCHINGS",
+    "METHODS",
+    "BenchOptions",
+    "BenchScene",
+    "MappingResult",
+    "MethodResult",
+    "PairCounts",
+    "cache_key",
+    "count_labelled",
+    "count_predictions",
+    "failures",
+    "landmark_of",
+    "phototourism_scene",
+    "raw_databases",
+    "read_cached",
+    "rendered_scene",
+    "results_table",
+    "run_benchmark",
+    "run_method",
+    "run_scene",
+    "strecha_scenes",
+    "verified_pair_names",
+    "write_cached",
+]
