@@ -30,7 +30,7 @@ from .journal import PairVerdict, append_journal, journal_path, load_journal, re
 from .model import cam2_from_cam1, read_model
 from .pairing import PairingOptions, planned_pair_ids
 from .reader import DatabaseReader, open_read_only
-from .validate import check_database, check_keypoints
+from .validate import check_database, check_keypoints, check_matches
 
 __all__ = [
     "ColmapDatabase",
@@ -45,6 +45,7 @@ __all__ = [
     "cam2_from_cam1",
     "check_database",
     "check_keypoints",
+    "check_matches",
     "copy_database",
     "fresh_copy",
     "journal_path",

@@ -62,10 +62,16 @@ def check_keypoints(path: str | os.PathLike[str]) -> None:
             if image_id not in matched or not rows:
                 continue
             found.add(image_id)
+            name = names.get(image_id, image_id)
+            if _blob_size(data) != rows * cols * 4 or cols < 2:
+                raise DatabaseError(
+                    f"{path}: image {name!r} has a keypoints blob of {_blob_size(data)} bytes, "
+                    f"not {rows} x {cols} float32; re-run feature extraction for it"
+                )
             points = np.frombuffer(data, dtype=np.float32).reshape(rows, cols)[:, :2]
             if not np.isfinite(points).all():
                 raise DatabaseError(
-                    f"{path}: image {names.get(image_id, image_id)!r} has NaN or infinite "
+                    f"{path}: image {name!r} has NaN or infinite "
                     "keypoints; re-run feature extraction for it"
                 )
     missing = sorted(matched - found)
@@ -75,6 +81,53 @@ def check_keypoints(path: str | os.PathLike[str]) -> None:
             f"{path}: {len(missing)} matched image(s) have no keypoints ({shown}); "
             "re-run feature extraction"
         )
+
+
+def check_matches(path: str | os.PathLike[str]) -> None:
+    """Raise DatabaseError naming the pair unless every matches row is a ``rows x 2`` uint32
+    blob whose indices lie within both images' keypoints.
+
+    pycolmap checks neither: a short blob stops it with an internal check message, and an
+    index past the keypoints reads out of bounds. Run after ``check_keypoints`` (every matched
+    image has keypoints), with sqlite3, so that bad input leaves the database byte-identical.
+    """
+    path = Path(path)
+    with read_only_connection(path) as connection:
+        problem = _first_matches_problem(connection)
+    # Raised once the connection is closed: a live cursor would keep its WAL files open.
+    if problem:
+        raise DatabaseError(f"{path}: {problem}; re-run matching for it")
+
+
+def _first_matches_problem(connection: sqlite3.Connection) -> str:
+    names = dict(connection.execute("SELECT image_id, name FROM images"))
+    num_keypoints = dict(connection.execute("SELECT image_id, rows FROM keypoints"))
+    query = "SELECT pair_id, rows, cols, data FROM matches WHERE rows > 0"
+    for pair_id, count, cols, data in connection.execute(query):
+        images = [
+            (names.get(i, i), num_keypoints.get(i, 0))
+            for i in pycolmap.pair_id_to_image_pair(pair_id)
+        ]
+        problem = _matches_problem(count, cols, data, images)
+        if problem:
+            return f"pair ({', '.join(repr(name) for name, _ in images)}) {problem}"
+    return ""
+
+
+def _matches_problem(rows: int, cols: int, data: bytes | None, images: list[tuple]) -> str:
+    """What is wrong with one matches row, "" if nothing; ``images``: (name, keypoint count)."""
+    if cols != 2 or _blob_size(data) != rows * 2 * 4:
+        return f"has a matches blob of {_blob_size(data)} bytes, not {rows} x 2 uint32"
+    matches = np.frombuffer(data, dtype=np.uint32).reshape(rows, 2)
+    for column, (name, count) in enumerate(images):
+        largest = int(matches[:, column].max())
+        if largest >= count:
+            return f"matches keypoint {largest} of {name!r}, which has {count} keypoints"
+    return ""
+
+
+def _blob_size(data: bytes | None) -> int:
+    return 0 if data is None else len(data)
 
 
 def check_is_sqlite_file(path: Path) -> None:

@@ -108,7 +108,8 @@ class VerifyReport:
             f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
             + (
                 f"; the view graph rejected {self.graph_rejected} of "
-                f"{counted(self.graph_pairs, 'verified pair')} ({self.graph_seconds:.1f} s)"
+                f"{counted(self.graph_pairs, 'verified pair')} and re-verified "
+                f"{self.graph_reverified} ({self.graph_seconds:.1f} s)"
                 if self.graph_pairs
                 else ""
             )
@@ -169,6 +170,7 @@ def verify_database(
     start = time.perf_counter()
     colmap.check_database(path)
     colmap.check_keypoints(path)
+    colmap.check_matches(path)
     device = resolve_device(run.device)
     model = load_model(options.weights, device)
     with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
