@@ -371,7 +371,12 @@ RUN_SECTIONS = {
     help="extraction, matching and SC-Net; auto: CUDA where each library has it",
 )
 @click.option("--num-threads", type=int, help="CPU threads of extraction, matching, mapping")
-@click.option("--overwrite", is_flag=True, help="verify every pair again and map again")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="verify every pair again and map again; redo extraction and matching too where "
+    "WORKSPACE was made with other settings",
+)
 @click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
 @click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
 @click.option(
@@ -385,8 +390,9 @@ def run_command(
 ) -> None:
     """Extract, match, verify with SC-Net and map the IMAGES folder inside WORKSPACE.
 
-    Every stage resumes: a re-run skips the work already done. Options: `scnet-sfm config run`
-    prints them with their defaults.
+    Every stage resumes: a re-run skips the work already done. A re-run with other settings
+    or changed images stops and names them (--overwrite redoes the stages they affect).
+    Options: `scnet-sfm config run` prints them with their defaults.
     """
     from .config import load_options
     from .pipeline import RunOptions, run

@@ -88,6 +88,14 @@ class MatchingReport:
         return f"matching ({self.method}): {self.matched} pairs matched, {done} already done"
 
 
+def clear_matches(database: str | Path) -> None:
+    """Delete every raw match and two-view geometry, keeping images and keypoints (matching
+    with other settings starts again from here)."""
+    with colmap_errors("clearing matches"), pycolmap.Database.open(database) as db:
+        db.clear_two_view_geometries()
+        db.clear_matches()
+
+
 def match_features(
     database: str | Path, options: MatchingOptions | None = None, *, progress: bool = True
 ) -> MatchingReport:

@@ -152,8 +152,7 @@ def reconstruct(
     if skipped:
         reconstructions = {int(path.name): pycolmap.Reconstruction(path) for path in existing}
     else:
-        for path in existing:
-            shutil.rmtree(path)
+        remove_models(output_dir)
         output_dir.mkdir(parents=True, exist_ok=True)
         reconstructions = _map(database, image_dir, output_dir, options, num_images, progress)
     if not reconstructions:
@@ -181,6 +180,12 @@ def model_dirs(output_dir: str | Path) -> list[Path]:
         return []
     found = [path for path in output_dir.iterdir() if path.name.isdigit() and _is_model(path)]
     return sorted(found, key=lambda path: int(path.name))
+
+
+def remove_models(output_dir: str | Path) -> None:
+    """Delete the numbered models of ``output_dir``; anything else there is kept."""
+    for path in model_dirs(output_dir):
+        shutil.rmtree(path)
 
 
 def _is_model(path: Path) -> bool:

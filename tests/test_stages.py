@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -166,6 +169,8 @@ def test_second_run_does_no_extraction_or_matching(
 def test_run_cli_resumes_and_prints_json(finished_run, image_dir, tiny_weights):
     workspace, _, _ = finished_run
     args = ["run", image_dir, workspace, "--weights", tiny_weights, "--device", "cpu", "--json"]
+    # The settings fast_options gave (device and threads are not settings).
+    args += ["--single-camera", "--mutual-nn"]
     result = CliRunner().invoke(main, [str(a) for a in args])
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output)
@@ -173,6 +178,118 @@ def test_run_cli_resumes_and_prints_json(finished_run, image_dir, tiny_weights):
     assert summary["matching"]["matched"] == 0
     assert summary["reconstruct"]["skipped"]
     assert summary["reconstruct"]["models"][0]["registered_images"] == NUM_IMAGES
+
+
+def copy_workspace(finished_run, tmp_path) -> Path:
+    workspace = tmp_path / "workspace"
+    shutil.copytree(finished_run[0], workspace)
+    return workspace
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        ({"extraction": {"max_image_size": 400}}, "extraction.max_image_size was 3200, now 400"),
+        ({"matching": {"mutual_nn": False}}, "matching.mutual_nn was True, now False"),
+        ({"verify": {"mode": "threshold"}}, "verify.mode was 'hybrid', now 'threshold'"),
+        ({"reconstruct": {"random_seed": 3}}, "reconstruct.random_seed was 0, now 3"),
+    ],
+    ids=["extraction", "matching", "verify", "reconstruct"],
+)
+def test_run_refuses_a_workspace_made_with_other_settings(
+    finished_run, image_dir, tiny_weights, tmp_path, change, named
+):
+    workspace = copy_workspace(finished_run, tmp_path)
+    before = (workspace / pipeline.DATABASE_NAME).read_bytes()
+    base = fast_options(tiny_weights)
+    ((stage, values),) = change.items()
+    options = replace(base, **{stage: replace(getattr(base, stage), **values)})
+    with pytest.raises(MappingError, match=re.escape(f"{named}; pass --overwrite to redo {stage}")):
+        run(image_dir, workspace, options, **QUIET_CPU)
+    assert (workspace / pipeline.DATABASE_NAME).read_bytes() == before
+
+
+def test_run_refuses_other_images_with_the_same_names(
+    finished_run, image_dir, tiny_weights, tmp_path
+):
+    workspace = copy_workspace(finished_run, tmp_path)
+    other = tmp_path / "other"
+    shutil.copytree(image_dir, other)
+    first = sorted(other.iterdir())[0]
+    cv2.imwrite(str(first), cv2.imread(str(first)), [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    result = CliRunner().invoke(
+        main,
+        [str(a) for a in ["run", other, workspace, "--weights", tiny_weights, "--device", "cpu"]]
+        + ["--single-camera", "--mutual-nn"],
+    )
+    assert result.exit_code == 1
+    assert f"image {first.name} changed" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_added_images_are_no_change_and_gone_ones_are(image_dir, tiny_weights):
+    options, names = fast_options(tiny_weights), sorted(p.name for p in image_dir.iterdir())
+    fewer = pipeline.workspace_settings(options, image_dir, names[:-1])
+    every = pipeline.workspace_settings(options, image_dir, names)
+    assert pipeline.first_change(fewer, every) == (None, None)
+    assert pipeline.first_change(every, fewer) == (
+        "extraction",
+        f"image {names[-1]} is gone from the image folder",
+    )
+    assert pipeline.first_change(
+        every,
+        pipeline.workspace_settings(
+            replace(options, matching=replace(options.matching, device="cuda", num_threads=7)),
+            image_dir,
+            names,
+        ),
+    ) == (None, None)  # device and threads do not change results
+
+
+def test_a_workspace_without_a_settings_record_is_refused(
+    finished_run, image_dir, tiny_weights, tmp_path
+):
+    workspace = copy_workspace(finished_run, tmp_path)
+    (workspace / pipeline.SETTINGS_NAME).unlink()
+    with pytest.raises(MappingError, match=r"no run\.json record"):
+        run(image_dir, workspace, fast_options(tiny_weights), **QUIET_CPU)
+
+
+def test_overwrite_redoes_matching_whose_settings_changed(
+    finished_run, image_dir, tiny_weights, tmp_path
+):
+    workspace = copy_workspace(finished_run, tmp_path)
+    base = fast_options(tiny_weights)
+    with open_read_only(workspace / pipeline.DATABASE_NAME) as reader:
+        loose = sum(len(m) for m in reader.matches().values())
+    ratio = replace(base, matching=replace(base.matching, mutual_nn=False))
+    report = run(image_dir, workspace, ratio, overwrite=True, **QUIET_CPU)
+    assert report.redone == "matching"
+    assert report.extraction.extracted == 0
+    assert report.matching.matched == NUM_IMAGES * (NUM_IMAGES - 1) // 2
+    assert report.verify.pairs_skipped == 0 and not report.reconstruct.skipped
+    with open_read_only(workspace / pipeline.DATABASE_NAME) as reader:
+        assert sum(len(m) for m in reader.matches().values()) < loose  # the ratio test's
+    # Now the workspace is the ratio test's: the same settings resume, the old ones stop.
+    assert run(image_dir, workspace, ratio, **QUIET_CPU).reconstruct.skipped
+    with pytest.raises(MappingError, match=r"matching\.mutual_nn"):
+        run(image_dir, workspace, base, **QUIET_CPU)
+
+
+def test_overwrite_redoes_extraction_whose_settings_changed(
+    finished_run, image_dir, tiny_weights, tmp_path
+):
+    workspace = copy_workspace(finished_run, tmp_path)
+    base = fast_options(tiny_weights)
+    pinhole = replace(base, extraction=replace(base.extraction, camera_model="PINHOLE"))
+    report = run(image_dir, workspace, pinhole, overwrite=True, **QUIET_CPU)
+    assert report.redone == "extraction"
+    assert report.extraction.extracted == NUM_IMAGES
+    assert report.matching.matched == NUM_IMAGES * (NUM_IMAGES - 1) // 2
+    with open_read_only(workspace / pipeline.DATABASE_NAME) as reader:
+        (camera,) = reader.cameras().values()
+    assert camera.model == pycolmap.CameraModelId.PINHOLE
+    assert report.reconstruct.models[0].registered_images == NUM_IMAGES
 
 
 def test_reconstruct_cli_global_mapper(finished_run, image_dir, tmp_path):
