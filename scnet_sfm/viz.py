@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import itertools
 import math
 import os
 import sys
@@ -63,9 +64,11 @@ _IMAGE_CACHE_SIZE = 8  # decoded images kept; consecutive pairs mostly share one
 
 @dataclass
 class Recording:
-    """An open rerun recording: the stream and the blueprint views logged parts ask for."""
+    """An open rerun recording: the stream, the file it writes (None: a viewer only) and the
+    blueprint views logged parts ask for."""
 
     stream: Any
+    path: Path | None = None
     views: list[tuple[str, Callable[[Any], Any]]] = field(default_factory=list)
 
     def add_view(self, name: str, make_view: Callable[[Any], Any]) -> None:
@@ -80,30 +83,47 @@ def recording(
 ) -> Iterator[Recording | None]:
     """Open a recording that writes ``path`` (an .rrd file) and/or streams to a spawned viewer.
 
-    Yields None when neither is asked for, so callers can always use ``with``. ``spawn``
-    without a display writes only the file (with a note on stderr), or raises VizError when
-    there is no file either.
+    Yields None when neither is asked for, so callers can always use ``with``. An existing
+    file is never replaced: the recording goes to the first free ``<stem>.1.rrd``,
+    ``<stem>.2.rrd``, ... beside it, with a note on stderr (a resumed run would otherwise
+    lose what the first one recorded). ``spawn`` without a display writes only the file (with
+    a note on stderr), or raises VizError when there is no file either.
     """
     if path is None and not spawn:
         yield None
         return
+    path = free_path(Path(path)) if path is not None else None
     rr = _import_rerun()
     stream = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
     stream.send_recording_name(name)
     sinks = []
     if path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(path)))
     if spawn:
         sinks.extend(_viewer_sinks(stream, rr, has_file=path is not None))
     stream.set_sinks(*sinks)
-    opened = Recording(stream)
+    opened = Recording(stream, path)
     try:
         yield opened
     finally:
         _send_blueprint(opened)
         stream.flush()
         stream.disconnect()
+
+
+def free_path(path: Path) -> Path:
+    """``path`` when no file is there, else the first free numbered name beside it."""
+    if path.is_dir():
+        raise VizError(
+            f"the recording must be a file (e.g. {path / 'run.rrd'}): {path} is a folder"
+        )
+    if not path.exists():
+        return path
+    names = (path.with_name(f"{path.stem}.{i}{path.suffix}") for i in itertools.count(1))
+    numbered = next(name for name in names if not name.exists())
+    print(f"{path} exists and is kept: recording to {numbered}", file=sys.stderr)
+    return numbered
 
 
 def _import_rerun():

@@ -292,6 +292,20 @@ def test_overwrite_redoes_extraction_whose_settings_changed(
     assert report.reconstruct.models[0].registered_images == NUM_IMAGES
 
 
+def test_a_resumed_run_keeps_the_first_recording(finished_run, image_dir, tiny_weights, tmp_path):
+    if finished_run[2] is None:
+        pytest.skip("rerun-sdk needs Python >= 3.11")
+    workspace = copy_workspace(finished_run, tmp_path)
+    first = (workspace / "run.rrd").read_bytes()
+    args = ["run", image_dir, workspace, "--weights", tiny_weights, "--device", "cpu", "--quiet"]
+    args += ["--single-camera", "--mutual-nn", "--rerun", workspace / "run.rrd"]
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    assert result.exit_code == 0, result.output
+    assert (workspace / "run.rrd").read_bytes() == first
+    assert f"recording to {workspace / 'run.1.rrd'}" in result.stderr
+    assert "/reconstruction/0/points" in rrd_entities(workspace / "run.1.rrd")
+
+
 def test_reconstruct_cli_global_mapper(finished_run, image_dir, tmp_path):
     workspace, _, _ = finished_run
     database = workspace / pipeline.DATABASE_NAME

@@ -207,3 +207,22 @@ def test_spawn_without_display(monkeypatch, tmp_path, capsys):
         assert opened is not None
     assert "no display" in capsys.readouterr().err
     assert (tmp_path / "only-file.rrd").stat().st_size > 0
+
+
+def test_an_existing_recording_is_kept_and_the_new_one_numbered(tmp_path, capsys):
+    rrd = tmp_path / "run.rrd"
+    for text in ("first", "second", "third"):
+        with viz.recording(rrd) as opened:
+            opened.stream.log("note", viz._import_rerun().TextDocument(text))
+    assert rrd_rows(rrd, "/note", "TextDocument:text") == [["first"]]
+    assert rrd_rows(tmp_path / "run.1.rrd", "/note", "TextDocument:text") == [["second"]]
+    assert opened.path == tmp_path / "run.2.rrd"
+    assert f"recording to {tmp_path / 'run.1.rrd'}" in capsys.readouterr().err
+
+
+def test_a_folder_as_recording_is_one_line(synthetic_scene, tiny_weights, tmp_path):
+    args = ["verify", synthetic_scene.database_path, "--weights", tiny_weights, "--rerun", tmp_path]
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    assert result.exit_code == 1
+    assert "must be a file" in result.output and "is a folder" in result.output
+    assert len(result.output.strip().splitlines()) == 1
