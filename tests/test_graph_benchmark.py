@@ -1,0 +1,242 @@
+"""The view-graph benchmark's library (scnet_sfm.graph_benchmark): labels, counts, one scene
+end to end, and the per-result cache that makes a killed run resumable."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from scnet_sfm import evaluate as ev
+from scnet_sfm import graph_benchmark as gb
+from scnet_sfm.data.doppelganger import SceneOptions
+from scnet_sfm.errors import ConfigError
+from scnet_sfm.two_view import GeometryOptions
+
+
+@pytest.mark.parametrize(
+    ("name", "landmark"),
+    [
+        ("piazza_san_marco_06795901_3725050516.jpg", "piazza_san_marco"),
+        ("st_pauls_cathedral_30776973_2635313996.jpg", "st_pauls_cathedral"),
+        ("london_bridge_19481797_2295892421.jpg", "london_bridge"),
+        ("images/united_states_capitol_26757027_6717084061.JPG", "united_states_capitol"),
+        ("tower_2019.png", "tower"),
+        ("studio_54b_12.jpg", "studio_54b"),  # "_54b" is not a digits part
+        ("no_digits_here.jpg", "no_digits_here"),
+    ],
+)
+def test_landmark_of(name: str, landmark: str) -> None:
+    assert gb.landmark_of(name) == landmark
+
+
+def photo_scene() -> gb.BenchScene:
+    return gb.phototourism_scene(Path("photos"))
+
+
+def test_photo_tourism_pairs_are_true_within_a_landmark_only() -> None:
+    scene = photo_scene()
+    assert scene.is_true_pair("piazza_san_marco_1_2.jpg", "piazza_san_marco_3_4.jpg")
+    assert not scene.is_true_pair("piazza_san_marco_1_2.jpg", "london_bridge_3_4.jpg")
+    verified = [
+        ("london_bridge_1_2.jpg", "london_bridge_3_4.jpg"),
+        ("london_bridge_1_2.jpg", "st_pauls_cathedral_5_6.jpg"),
+        ("piazza_san_marco_1_2.jpg", "st_pauls_cathedral_5_6.jpg"),
+        ("piazza_san_marco_1_2.jpg", "piazza_san_marco_7_8.jpg"),
+        ("piazza_san_marco_3_2.jpg", "piazza_san_marco_7_8.jpg"),
+    ]
+    assert gb.count_labelled(verified, scene.is_true_pair) == gb.PairCounts(5, 2, 3)
+    assert gb.count_labelled([], scene.is_true_pair) == gb.PairCounts(0, 0, 0)
+
+
+def test_scene_labels_by_kind() -> None:
+    strecha = gb.BenchScene("s", "strecha", Path("images"), Path("gt.json"))
+    assert strecha.is_true_pair("a.png", "b.png")  # every Strecha pair is true
+    rendered = gb.BenchScene(
+        "r", "rendered", Path("images"), Path("gt.json"), frozenset({("a.png", "b.png")})
+    )
+    assert rendered.is_true_pair("b.png", "a.png")  # either order
+    assert not rendered.is_true_pair("a.png", "c.png")
+    with pytest.raises(ConfigError, match=r"gt\.json"):
+        gb.BenchScene("s", "strecha", Path("images"))
+    with pytest.raises(ConfigError, match="kind"):
+        gb.BenchScene("s", "video", Path("images"), Path("gt.json"))
+
+
+def prediction(image1: str, image2: str, inliers: int, correct: int) -> ev.PairPrediction:
+    return ev.PairPrediction(image1, image2, 100, 50, True, inliers, correct)
+
+
+def test_count_predictions_uses_the_bad_pair_rule() -> None:
+    true = frozenset({("a", "b"), ("a", "c"), ("b", "c")})
+    scene = gb.BenchScene("r", "rendered", Path("images"), Path("gt.json"), true)
+    predictions = [
+        prediction("a", "b", 40, 39),  # true, verified, right: kept
+        prediction("a", "c", 40, 10),  # true pair, but its inliers are mostly wrong: wrong
+        prediction("b", "c", 0, 0),  # true, not verified
+        prediction("a", "d", 40, 20),  # precision exactly 0.5: not wrong, but not true
+        prediction("b", "d", 30, 14),  # no overlap, precision < 0.5: wrong
+    ]
+    counts = gb.count_predictions(predictions, scene.is_true_pair)
+    assert counts == gb.PairCounts(verified=4, wrong=2, true_kept=1)
+    # The rule's threshold is evaluate's.
+    assert gb.count_predictions(predictions, scene.is_true_pair, bad_precision=0.2).wrong == 0
+
+
+def result(method: str, counts: gb.PairCounts, **kwargs) -> gb.MethodResult:
+    mappings = kwargs.pop(
+        "mappings",
+        (
+            gb.MappingResult("incremental", 8, 8, 0.01, 0.05, 1.0),
+            gb.MappingResult("global", 8, 0, seconds=1.0, failure="no model"),
+        ),
+    )
+    values = dict(
+        scene="s", kind="rendered", matching="ratio", method=method, counts=counts,
+        auc5=50.0, verify_seconds=1.0, graph_seconds=None, graph_rejected=None,
+        mappings=mappings,
+    )  # fmt: skip
+    return gb.MethodResult(**{**values, **kwargs})
+
+
+def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
+    rows = [
+        result("colmap", gb.PairCounts(30, 20, 10)),
+        result("scnet+graph", gb.PairCounts(12, 2, 10), graph_seconds=0.5, graph_rejected=18),
+        result("colmap", gb.PairCounts(10, 0, 10), matching="mnn"),
+    ]
+    lines = gb.results_table(rows).splitlines()
+    assert len(lines) == 2 + len(rows)
+    graph = [cell.strip() for cell in lines[3].strip("|").split("|")]
+    columns = dict(zip(gb.TABLE_COLUMNS, graph, strict=True))
+    assert columns["wrong / COLMAP's"] == "2 / 20 (10 %)"
+    assert columns["true kept / COLMAP's"] == "10 / 10 (100 %)"
+    assert columns["graph cut"] == "18"
+    assert columns["incr. reg"] == "8/8"
+    assert columns["incr. err med / max"] == "0.01 / 0.05"
+    assert columns["global reg"] == "failed"
+    mnn = dict(zip(gb.TABLE_COLUMNS, lines[4].strip("|").split("|"), strict=True))
+    assert mnn["wrong / COLMAP's"].strip() == "0 / 0"  # no share of nothing
+    assert gb.failures(rows) == [f"s {m} {r} global: no model" for m, r in [
+        ("ratio", "colmap"), ("ratio", "scnet+graph"), ("mnn", "colmap")]]  # fmt: skip
+
+
+def test_results_survive_json_with_infinite_errors(tmp_path: Path) -> None:
+    row = result(
+        "colmap",
+        gb.PairCounts(3, 1, 2),
+        mappings=(gb.MappingResult("incremental", 8, 2, math.inf, math.inf, 1.0),),
+        key="k",
+    )
+    path = tmp_path / "r.json"
+    gb.write_cached(path, row)
+    back = gb.read_cached(path, "k")
+    assert back is not None and back.counts == row.counts
+    assert back.mapping("incremental").centre_error_median is None
+    assert gb.read_cached(path, "other settings") is None
+    path.write_text('{"scene": ')  # a half-written file (not by write_cached) is no result
+    assert gb.read_cached(path, "k") is None
+
+
+def test_options_reject_unknown_names(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="method"):
+        gb.BenchOptions(tmp_path, methods=("colmap", "magic"))
+    with pytest.raises(ConfigError, match="mapper"):
+        gb.BenchOptions(tmp_path, mappers=("sequential",))
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory: pytest.TempPathFactory, tiny_weights: Path):
+    """One small rendered scene through COLMAP and scnet-sfm with the graph stage, ratio
+    matches, the incremental mapper."""
+    work = tmp_path_factory.mktemp("bench-graph")
+    scene = gb.rendered_scene(
+        work, 3, num_threads=2, options=SceneOptions(num_views=8, image_size=(320, 240), seed=3)
+    )
+    options = gb.BenchOptions(
+        work,
+        tiny_weights,
+        "cpu",
+        2,
+        GeometryOptions(random_seed=0),
+        matchings=("ratio",),
+        methods=("colmap", "scnet+graph"),
+        mappers=("incremental",),
+    )
+    results = gb.run_benchmark([scene], options)
+    return scene, options, results
+
+
+def test_one_scene_end_to_end(small_run) -> None:
+    scene, options, results = small_run
+    assert [(r.scene, r.matching, r.method) for r in results] == [
+        ("rendered-3", "ratio", "colmap"),
+        ("rendered-3", "ratio", "scnet+graph"),
+    ]
+    colmap_row, graph_row = results
+    # The counts agree with evaluate's own bad pairs and verified pairs on the same database.
+    database = options.work / "runs" / "rendered-3" / "ratio" / "colmap.db"
+    raw = options.work / "raw" / "rendered-3" / "ratio.db"
+    scores = ev.evaluate_database(database, ev.load_ground_truth(scene.gt_path), raw_path=raw).pairs
+    assert colmap_row.counts.verified == scores.verified_pairs > 0
+    assert colmap_row.counts.wrong == scores.bad_pairs
+    assert colmap_row.auc5 == pytest.approx(scores.auc[5.0])
+    for row in results:
+        assert row.counts.wrong + row.counts.true_kept <= row.counts.verified
+        assert row.counts.true_kept <= len(scene.true_pairs)
+        (mapping,) = row.mappings
+        assert mapping.mapper == "incremental" and mapping.images == 8
+        assert mapping.failure or 0 < mapping.registered <= 8
+    assert colmap_row.graph_rejected is None and colmap_row.graph_seconds is None
+    assert graph_row.graph_rejected is not None and graph_row.graph_seconds >= 0
+    assert graph_row.counts.verified <= scores.pairs
+    saved = json.loads((options.work / "results.json").read_text())
+    assert [row["method"] for row in saved] == ["colmap", "scnet+graph"]
+
+
+def test_a_rerun_only_does_what_is_missing(small_run) -> None:
+    scene, options, results = small_run
+    calls = []
+
+    def counting_run(scene, matching, raw, method, options, gt):
+        calls.append(method)
+        return gb.run_method(scene, matching, raw, method, options, gt)
+
+    # Everything cached: nothing runs, the same figures come back.
+    assert gb.run_scene(scene, options, run=counting_run) == results
+    assert calls == []
+    # A kill after COLMAP's result: only the graph method runs again.
+    gb.result_path(options.work, scene.name, "ratio", "scnet+graph").unlink()
+    again = gb.run_scene(scene, options, run=counting_run)
+    assert calls == ["scnet+graph"]
+    assert again[1].counts == results[1].counts  # same seeds, same decisions
+    # Other settings (a RANSAC seed) make every cached result stale.
+    reseeded = gb.BenchOptions(
+        options.work,
+        options.weights,
+        "cpu",
+        2,
+        GeometryOptions(random_seed=1),
+        matchings=("ratio",),
+        methods=("colmap",),
+        mappers=(),
+    )
+    calls.clear()
+    gb.run_scene(scene, reseeded, run=counting_run)
+    assert calls == ["colmap"]
+
+
+def test_a_database_that_cannot_be_mapped_is_a_result(small_run) -> None:
+    scene, options, _ = small_run
+    raw = options.work / "raw" / "rendered-3" / "ratio.db"  # no verified pair at all
+    copy = options.work / "unmappable.db"
+    from scnet_sfm import colmap
+
+    colmap.fresh_copy(raw, copy)
+    mapping = gb.map_database(copy, scene, "global", None, 2)
+    assert mapping.registered == 0 and mapping.failure
