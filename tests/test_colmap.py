@@ -144,32 +144,32 @@ def test_check_leaves_a_hot_wal_alone(synthetic_scene):
 # --------------------------------------------------------------------------- copies
 
 
-def test_backup_of_a_wal_database_is_consistent_and_never_overwrites(synthetic_scene):
+def test_backup_of_a_wal_database_is_consistent_and_kept_once(synthetic_scene):
     path = synthetic_scene.database_path
     leave_hot_wal(path, "UPDATE images SET name = 'renamed.png' WHERE image_id = 1")
     before = folder_state(path)
 
-    first = backup_database(path)
-    second = backup_database(path)
+    backup, made = backup_database(path)
 
-    assert (first.name, second.name) == ("database.db.bak", "database.db.bak1")
+    assert (backup.name, made) == ("database.db.bak", True)
     assert folder_state(path)[0] == before[0]
-    for backup in (first, second):
-        assert not Path(f"{backup}-wal").exists()
-        with contextlib.closing(
-            sqlite3.connect(f"{backup.as_uri()}?mode=ro", uri=True)
-        ) as connection:
-            assert connection.execute("PRAGMA integrity_check").fetchone() == ("ok",)
-            name = connection.execute("SELECT name FROM images WHERE image_id = 1").fetchone()
-        assert name == ("renamed.png",)  # the committed WAL content is in the copy
-        assert matches_table(backup) == matches_table(path)
+    assert not Path(f"{backup}-wal").exists()
+    with contextlib.closing(sqlite3.connect(f"{backup.as_uri()}?mode=ro", uri=True)) as connection:
+        assert connection.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+        name = connection.execute("SELECT name FROM images WHERE image_id = 1").fetchone()
+    assert name == ("renamed.png",)  # the committed WAL content is in the copy
+    assert matches_table(backup) == matches_table(path)
+    original = backup.read_bytes()
+    sql(path, "UPDATE images SET name = 'changed.png' WHERE image_id = 1")
+    assert backup_database(path) == (backup, False)  # the original's backup stays as it was
+    assert backup.read_bytes() == original
+    assert not Path(f"{path}.bak1").exists()
 
 
 def test_backup_to_an_explicit_path(synthetic_scene, tmp_path):
     target = tmp_path / "saved.db"
-    target.write_bytes(b"precious")
-    assert backup_database(synthetic_scene.database_path, target) == tmp_path / "saved.db1"
-    assert target.read_bytes() == b"precious"
+    assert backup_database(synthetic_scene.database_path, target) == (target, True)
+    assert matches_table(target) == matches_table(synthetic_scene.database_path)
 
 
 def test_copy_database(synthetic_scene, tmp_path):

@@ -6,7 +6,12 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
+import shutil
 import sqlite3
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,10 +21,13 @@ import torch
 from click.testing import CliRunner
 
 from scnet_sfm.cli import main
+from scnet_sfm.colmap import journal_path, lock_path, open_read_only
 from scnet_sfm.errors import WeightsError
 from scnet_sfm.model import SCNet, SCNetConfig
 from scnet_sfm.model.weights import load_weights, save_weights
-from scnet_sfm.verify import VerifyReport
+from scnet_sfm.verify import VerifyOptions, VerifyReport, VerifyRun, verify_database
+
+QUIET = VerifyRun(progress=False, backup=False)
 
 
 def digest(path: Path) -> str:
@@ -117,3 +125,164 @@ def test_corrupt_matches_are_one_line_naming_the_pair(
     assert f"pair ({names[0]!r}, {names[1]!r})" in result.stderr
     assert digest(path) == before
     assert sorted(p.name for p in path.parent.iterdir()) == listing  # no backup, no journal
+
+
+# ------------------------------------------------------------------------------- read-only
+
+
+def without_root_override(command: list[str]) -> list[str]:
+    """``command`` run as a user whom file permissions bind. CI runs as root, which they do
+    not bind: drop CAP_DAC_OVERRIDE from the bounding set (the user stays root, so the test's
+    files stay readable)."""
+    if os.geteuid() != 0:
+        return command
+    setpriv = shutil.which("setpriv")
+    if setpriv is None:
+        pytest.skip("running as root without setpriv: file permissions cannot bind this test")
+    prefix = [setpriv, "--bounding-set=-dac_override"]
+    if subprocess.run([*prefix, "true"], check=False).returncode != 0:
+        pytest.skip("setpriv cannot drop CAP_DAC_OVERRIDE here (no CAP_SETPCAP)")
+    return [*prefix, *command]
+
+
+def verify_process(path: Path, weights: Path, *flags: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "scnet_sfm.cli", "verify", str(path), "--weights"]
+    command += [str(weights), "--quiet", *flags]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        without_root_override(command), env=env, capture_output=True, text=True, check=False
+    )
+
+
+@contextlib.contextmanager
+def read_only(*paths: Path):
+    modes = [path.stat().st_mode for path in paths]
+    for path in paths:
+        path.chmod(0o555 if path.is_dir() else 0o444)
+    try:
+        yield
+    finally:
+        for path, mode in zip(paths, modes, strict=True):
+            path.chmod(mode)
+
+
+def folder_listing(path: Path) -> list[str]:
+    return sorted(p.name for p in path.parent.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("read_only_paths", "message"),
+    [
+        (lambda db: [db], "is read-only (Permission denied)"),
+        (lambda db: [db.parent], "is writable but its folder"),
+    ],
+    ids=["file", "folder"],
+)
+def test_read_only_database_is_one_line_and_leaves_nothing(
+    synthetic_scene, tiny_weights, read_only_paths, message
+):
+    path = synthetic_scene.database_path
+    before, listing = digest(path), folder_listing(path)
+    with read_only(*read_only_paths(path)):
+        result = verify_process(path, tiny_weights)
+    assert result.returncode == 1, result.stderr
+    assert result.stderr.strip().count("\n") == 0, result.stderr  # no glog warning either
+    assert message in result.stderr
+    assert digest(path) == before
+    assert folder_listing(path) == listing  # no .bak, -wal, -shm or lock
+
+
+def test_dry_run_and_output_read_a_read_only_database(synthetic_scene, tiny_weights, tmp_path):
+    path = synthetic_scene.database_path
+    output_folder = tmp_path / "out"
+    output_folder.mkdir()
+    output = output_folder / "verified.db"
+    before, listing = digest(path), folder_listing(path)
+    with read_only(path, path.parent):
+        dry = verify_process(path, tiny_weights, "--dry-run")
+        copied = verify_process(path, tiny_weights, "--output", str(output))
+    assert dry.returncode == 0, dry.stderr
+    assert "dry run" in dry.stdout
+    assert copied.returncode == 0, copied.stderr
+    assert "0 pairs verified" not in copied.stdout
+    assert digest(path) == before
+    assert folder_listing(path) == listing
+
+
+def test_dry_run_and_output_read_a_locked_database(synthetic_scene, tiny_weights, tmp_path):
+    path = synthetic_scene.database_path
+    options = VerifyOptions(weights=tiny_weights)
+    holder = sqlite3.connect(path, isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")  # as COLMAP holds it while it writes
+    try:
+        dry = verify_database(path, options, VerifyRun(progress=False, dry_run=True))
+        output = tmp_path / "verified.db"
+        copied = verify_database(path, options, VerifyRun(progress=False, output=output))
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    assert dry.pairs_verified == copied.pairs_verified == len(synthetic_scene.true_inliers)
+
+
+# ------------------------------------------------------------------------------- backups
+
+
+def geometry_rows(path: Path) -> int:
+    with open_read_only(path) as reader:
+        return reader.num_verified_pairs()
+
+
+def test_one_backup_of_the_original_and_none_when_nothing_is_written(synthetic_scene, tiny_weights):
+    path = synthetic_scene.database_path
+    options = VerifyOptions(weights=tiny_weights)
+    first = verify_database(path, options, VerifyRun(progress=False))
+    backup = Path(f"{path}.bak")
+    assert (first.backup, first.backup_made) == (str(backup), True)
+    assert f"backup {backup} (made now)" in first.summary()
+    assert geometry_rows(backup) == 0  # the original, before any geometry was written
+
+    before = digest(path)
+    idle = verify_database(path, options, VerifyRun(progress=False))
+    assert idle.pairs_skipped == idle.pairs_total and idle.backup is None
+    assert digest(path) == before  # nothing to do: not even opened for writing
+
+    again = verify_database(path, options, VerifyRun(progress=False, overwrite=True))
+    assert (again.backup, again.backup_made) == (str(backup), False)
+    assert f"backup {backup} (of the original" in again.summary()
+    assert geometry_rows(backup) == 0
+    assert sorted(p.name for p in path.parent.glob("*.bak*")) == [backup.name]
+
+
+# ------------------------------------------------------------------------------- two runs
+
+
+def test_a_second_run_on_one_database_refuses_and_a_killed_run_leaves_no_lock(
+    make_scene, tiny_weights
+):
+    path = make_scene(images_per_camera=5).database_path  # 45 pairs
+    command = [sys.executable, "-m", "scnet_sfm.cli", "verify", str(path), "--weights"]
+    command += [str(tiny_weights), "--batch-size", "1", "--quiet", "--no-backup"]
+    first = subprocess.Popen(
+        command, env={**os.environ, "OMP_NUM_THREADS": "1"}, stderr=subprocess.PIPE
+    )
+    try:
+        journal = journal_path(path)
+        deadline = time.time() + 120
+        while time.time() < deadline and first.poll() is None:
+            if journal.exists() and journal.read_text().count("\n") >= 1:
+                break
+            time.sleep(0.01)
+        second = CliRunner().invoke(main, ["verify", str(path), "--weights", str(tiny_weights)])
+        assert first.poll() is None, "the first run finished before the second started"
+    finally:
+        first.kill()  # SIGKILL: the OS drops its lock
+        first.wait()
+        first.stderr.close()
+    assert second.exit_code == 1, second.output
+    assert len(second.stderr.strip().splitlines()) == 1, second.stderr
+    assert "another scnet-sfm run is writing to" in second.stderr
+    assert not list(path.parent.glob("*.bak*"))
+
+    report = verify_database(path, VerifyOptions(weights=tiny_weights), QUIET)
+    assert report.pairs_skipped + report.pairs_verified + report.pairs_rejected == 45
+    assert not lock_path(path).exists()

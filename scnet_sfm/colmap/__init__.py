@@ -9,6 +9,7 @@ schemas in place, needs the write lock, and writes to the file header even when 
 - ``validate``: checks that a file is a usable COLMAP database, before anything opens it;
 - ``copies``: backups and copies that take WAL sidecars along;
 - ``journal``: the sidecar record of verified pairs that makes a re-run resume;
+- ``lock``: one writing run per database at a time;
 - ``database``: ``ColmapDatabase``, read-write through pycolmap;
 - ``reader``: ``DatabaseReader``, read-only through sqlite3;
 - ``pairing``: the pairs pycolmap's matchers would match;
@@ -26,11 +27,25 @@ sqlite3 connection in this package is therefore closed before pycolmap opens the
 from ..errors import DatabaseError
 from .copies import backup_database, copy_database, fresh_copy
 from .database import ColmapDatabase, GeometryItem, ImagePair
-from .journal import PairVerdict, append_journal, journal_path, load_journal, reset_journal
+from .journal import (
+    PairVerdict,
+    append_journal,
+    completed_pair_ids,
+    journal_path,
+    load_journal,
+    reset_journal,
+)
+from .lock import exclusive_run, lock_path
 from .model import cam2_from_cam1, read_model
 from .pairing import PairingOptions, planned_pair_ids
 from .reader import DatabaseReader, open_read_only
-from .validate import check_database, check_keypoints, check_matches
+from .validate import (
+    check_database,
+    check_keypoints,
+    check_matches,
+    check_writable,
+    check_write_lock_free,
+)
 
 __all__ = [
     "ColmapDatabase",
@@ -46,10 +61,15 @@ __all__ = [
     "check_database",
     "check_keypoints",
     "check_matches",
+    "check_writable",
+    "check_write_lock_free",
+    "completed_pair_ids",
     "copy_database",
+    "exclusive_run",
     "fresh_copy",
     "journal_path",
     "load_journal",
+    "lock_path",
     "open_read_only",
     "planned_pair_ids",
     "read_model",

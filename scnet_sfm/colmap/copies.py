@@ -5,7 +5,6 @@ from __future__ import annotations
 import glob
 import os
 import sqlite3
-from collections.abc import Iterator
 from pathlib import Path
 
 from ..errors import DatabaseError
@@ -14,22 +13,23 @@ from .validate import check_is_sqlite_file, read_only_connection
 
 def backup_database(
     path: str | os.PathLike[str], backup_path: str | os.PathLike[str] | None = None
-) -> Path:
-    """Copy the database to a backup that overwrites nothing, and return the backup's path.
+) -> tuple[Path, bool]:
+    """Copy the database to ``backup_path`` (default ``<path>.bak``) unless a backup is there.
 
-    The backup goes to ``backup_path`` (default ``<path>.bak``); if that exists, to the first
-    free name among ``<backup_path>1``, ``<backup_path>2``, ... The copy is consistent even
-    while the database has an un-checkpointed WAL (sqlite3's online backup API).
+    A backup found there was made by an earlier run, before it changed anything: it holds the
+    original, which later runs must neither replace nor pile up copies beside. The copy is
+    consistent even while the database has an un-checkpointed WAL (sqlite3's online backup
+    API).
+
+    Returns:
+        The backup's path and whether it was made now.
     """
     path = Path(path)
-    base = Path(backup_path) if backup_path is not None else Path(f"{path}.bak")
-    target = next(
-        candidate
-        for candidate in (Path(f"{base}{suffix}") for suffix in _numbered_suffixes())
-        if not candidate.exists()
-    )
+    target = Path(backup_path) if backup_path is not None else Path(f"{path}.bak")
+    if target.exists():
+        return target, False
     _sqlite_copy(path, target)
-    return target
+    return target, True
 
 
 def copy_database(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
@@ -48,14 +48,6 @@ def fresh_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None
     for stale in dst.parent.glob(f"{glob.escape(dst.name)}*"):
         stale.unlink()
     copy_database(src, dst)
-
-
-def _numbered_suffixes() -> Iterator[str]:
-    yield ""
-    number = 1
-    while True:
-        yield str(number)
-        number += 1
 
 
 def _sqlite_copy(src: Path, dst: Path) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DatabaseError
-from .journal import PairVerdict, load_journal
+from .journal import PairVerdict, completed_pair_ids
 from .validate import check_database
 
 # TwoViewGeometry.config is a plain int; it compares equal to these enum members.
@@ -160,16 +160,9 @@ class ColmapDatabase:
         return set(pair_ids)
 
     def completed_pair_ids(self) -> set[int]:
-        """Journaled pairs that need no new verification: the database still agrees with their
-        journaled verdict (same raw match count, same inlier count, none for a rejection)."""
-        num_matches = self.num_matches()
+        """Journaled pairs that need no new verification (see ``journal.completed_pair_ids``)."""
         num_inliers = dict(zip(*self._database.read_two_view_geometry_num_inliers(), strict=True))
-        return {
-            pair_id
-            for pair_id, verdict in load_journal(self.path).items()
-            if num_matches.get(pair_id) == verdict.num_matches
-            and num_inliers.get(pair_id, 0) == verdict.num_inliers
-        }
+        return completed_pair_ids(self.path, self.num_matches(), num_inliers)
 
     # ------------------------------------------------------------------- writing
 

@@ -6,7 +6,7 @@ verified (a rejected pair has no geometry row, exactly like an unverified one). 
 ``<database>.scnet-sfm.jsonl`` keeps that record: after each batch's transaction has committed,
 one JSON line listing the batch's verdicts (pair id, raw match count, inliers written, 0 for a
 rejection) is appended and fsynced: ``append_journal(db.path, db.write_geometries(items))``.
-Resume skips ``db.completed_pair_ids()``; ``reset_journal`` forgets everything (--overwrite).
+Resume skips ``completed_pair_ids``; ``reset_journal`` forgets everything (--overwrite).
 
 - A kill between commit and journal append only loses the journal line: those pairs are
   verified again, which is harmless because writes replace rows.
@@ -16,7 +16,7 @@ Resume skips ``db.completed_pair_ids()``; ``reset_journal`` forgets everything (
   from a backup, or lost its last commits to a power cut: COLMAP writes with synchronous=OFF).
   A journaled pair therefore only counts as done while the database still agrees with the
   verdict: same raw match count, and a geometry with the journaled inlier count (none for a
-  rejection). See ``ColmapDatabase.completed_pair_ids``.
+  rejection). See ``completed_pair_ids``.
 
 Copies made by ``backup_database`` and ``copy_database`` do not take the journal along; their
 pairs would be verified again, never skipped wrongly.
@@ -95,6 +95,22 @@ def append_journal(db_path: str | os.PathLike[str], verdicts: Sequence[PairVerdi
         journal.write(line)
         journal.flush()
         os.fsync(journal.fileno())
+
+
+def completed_pair_ids(
+    db_path: str | os.PathLike[str], num_matches: dict[int, int], num_inliers: dict[int, int]
+) -> set[int]:
+    """Journaled pairs that need no new verification: the database still agrees with their
+    journaled verdict (same raw match count, same inlier count, none for a rejection).
+
+    ``num_matches`` and ``num_inliers`` are the database's, by pair id.
+    """
+    return {
+        pair_id
+        for pair_id, verdict in load_journal(db_path).items()
+        if num_matches.get(pair_id) == verdict.num_matches
+        and num_inliers.get(pair_id, 0) == verdict.num_inliers
+    }
 
 
 def reset_journal(db_path: str | os.PathLike[str]) -> None:

@@ -82,6 +82,15 @@ class DatabaseReader:
         """Keypoint count by image id, for images with a keypoints row."""
         return dict(self._connection.execute("SELECT image_id, rows FROM keypoints"))
 
+    def num_matches(self) -> dict[int, int]:
+        """Raw match count by pair id, for pairs with matches (``ColmapDatabase.num_matches``)."""
+        return dict(self._connection.execute("SELECT pair_id, rows FROM matches WHERE rows > 0"))
+
+    def num_inliers(self) -> dict[int, int]:
+        """Inlier count by pair id, for pairs whose geometry has inliers."""
+        query = "SELECT pair_id, rows FROM two_view_geometries WHERE rows > 0"
+        return dict(self._connection.execute(query))
+
     def matches(self) -> dict[int, np.ndarray]:
         """Raw matches by pair id, (M, 2) uint32 in stored order, for pairs with matches."""
         rows = self._connection.execute("SELECT pair_id, rows, data FROM matches WHERE rows > 0")

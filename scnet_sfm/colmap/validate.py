@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sqlite3
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -24,11 +25,14 @@ def check_database(path: str | os.PathLike[str], *, writable: bool = True) -> No
     """Raise DatabaseError unless ``path`` is a COLMAP database with matches.
 
     The file is left byte-identical and no -wal/-shm file is left behind that was not there
-    before. With ``writable`` the database must also accept a write transaction now, i.e.
-    no other process (COLMAP) holds its write lock and the file is not read-only.
+    before. With ``writable`` the database must also accept a write transaction now: this
+    process can write the file and its folder, and no other process (COLMAP) holds its
+    write lock. Without it (a dry run, a copy) a read-only or locked database is fine.
     """
     path = Path(path)
     check_is_sqlite_file(path)
+    if writable:
+        check_writable(path)
     try:
         with read_only_connection(path) as connection:
             check_colmap_schema(connection, path)
@@ -175,11 +179,54 @@ def _check_write_lock_free(path: Path) -> None:
                 f"{path} is locked by another process (is COLMAP still running on it?); "
                 "wait for it to finish and retry"
             ) from error
-        if "readonly" in message:
-            raise DatabaseError(f"{path} is read-only; work on a writable copy") from error
         raise
     finally:
         probe.close()
+
+
+def check_writable(path: Path) -> None:
+    """Raise DatabaseError unless this process can write the database and its folder."""
+    problem = write_access_problem(path)
+    if problem:
+        raise DatabaseError(f"{problem}; make it writable or write a copy with --output")
+
+
+def check_write_lock_free(path: Path) -> None:
+    """Raise DatabaseError if another process (COLMAP) holds the database's write lock."""
+    try:
+        with read_only_connection(path):  # not the last connection: see check_database
+            _check_write_lock_free(path)
+    except sqlite3.Error as error:
+        raise DatabaseError(f"cannot use {path} as a COLMAP database: {error}") from error
+
+
+def write_access_problem(path: Path) -> str:
+    """Why this process cannot change the database, "" if it can.
+
+    Tried for real, creating nothing visible: permission bits say nothing about root, ACLs or
+    read-only mounts, and a lock probe passes on a read-only WAL database. The folder counts
+    too: SQLite creates its -wal/-shm (or -journal) files beside the database, and a run its
+    backup and lock there.
+    """
+    try:
+        os.close(os.open(path, os.O_RDWR))
+    except OSError as error:
+        return f"{path} is read-only ({error.strerror})"
+    try:
+        with tempfile.TemporaryFile(dir=path.parent):  # O_TMPFILE: no name is ever made
+            pass
+    except OSError as error:
+        return (
+            f"{path} is writable but its folder {path.parent} is not ({error.strerror}), "
+            "and SQLite must create its -wal and -shm files there"
+        )
+    return ""
+
+
+def is_wal(path: Path) -> bool:
+    """Whether the database is in WAL mode (header bytes 18-19: file format versions 2)."""
+    with path.open("rb") as file:
+        return file.read(20)[18:20] == b"\x02\x02"
 
 
 @contextlib.contextmanager
@@ -188,12 +235,17 @@ def read_only_connection(path: Path) -> Iterator[sqlite3.Connection]:
 
     Reading a WAL database creates its -wal/-shm files, and a read-only connection cannot
     remove them. If they did not exist before, a plain connection is opened after the read:
-    as the last connection it checkpoints the (empty) WAL and deletes both files.
+    as the last connection it checkpoints the (empty) WAL and deletes both files. Where this
+    process cannot do that (a read-only file or folder), the database is read as immutable
+    instead, which creates no file: without a -wal the file holds every committed change.
     """
     sidecars = wal_sidecars(path)
     had_sidecars = any(sidecar.exists() for sidecar in sidecars)
+    immutable = not had_sidecars and is_wal(path) and bool(write_access_problem(path))
     connection = sqlite3.connect(
-        f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=LOCK_TIMEOUT_S
+        f"{path.resolve().as_uri()}?mode=ro{'&immutable=1' if immutable else ''}",
+        uri=True,
+        timeout=LOCK_TIMEOUT_S,
     )
     try:
         yield connection

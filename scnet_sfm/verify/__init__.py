@@ -4,7 +4,10 @@
 matches with SC-Net in batches, decides the inliers, estimates the geometry with pycolmap and
 writes one ``TwoViewGeometry`` per accepted pair (a rejected pair gets none). Raw matches are
 never touched. Writes go in one transaction per batch and a sidecar journal records finished
-pairs, so an interrupted run leaves a consistent database and a re-run resumes.
+pairs, so an interrupted run leaves a consistent database and a re-run resumes. A run that
+writes into the database holds its run lock (:mod:`scnet_sfm.colmap.lock`), and backs it up
+to ``<database>.bak`` before its first write unless an earlier run's backup of the original
+is there; a run with nothing to do writes nothing, not even a backup.
 
 Inlier modes:
 - ``threshold``: the paper's rule, logit > ``logit_threshold``; pycolmap then estimates E / F / H
@@ -27,11 +30,11 @@ that every pairwise test accepts. Its removals are written and journaled like an
 
 from __future__ import annotations
 
+import contextlib
 import os
-import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -85,6 +88,7 @@ class VerifyReport:
     seconds: float = 0.0
     dry_run: bool = False
     backup: str | None = None
+    backup_made: bool = False
     mode: str = "hybrid"
     device: str = "cpu"
     graph_pairs: int = 0
@@ -113,6 +117,12 @@ class VerifyReport:
                 if self.graph_pairs
                 else ""
             )
+            + (
+                f"; backup {self.backup} "
+                f"({'made now' if self.backup_made else 'of the original, kept from before'})"
+                if self.backup
+                else ""
+            )
             + (" (dry run: nothing written)" if self.dry_run else "")
         )
 
@@ -124,27 +134,63 @@ def counted(count: int, noun: str) -> str:
     return f"{count} {noun}{'es' if noun.endswith('ch') else 's'}"
 
 
-def prepare_target(path: Path, run: VerifyRun, scratch: Path) -> tuple[Path, str | None]:
-    """The database to work on and the backup made, if any.
+@dataclass(frozen=True)
+class Target:
+    """The database a run works on, and the backup of the input, if any."""
+
+    path: Path
+    backup: Path | None = None
+    backup_made: bool = False
+
+
+@contextlib.contextmanager
+def open_target(path: Path, run: VerifyRun, writes: bool) -> Iterator[Target]:
+    """The database to work on: the input (backed up unless nothing will be written), an
+    ``--output`` copy, or a dry run's scratch copy.
 
     pycolmap writes the file header whenever it opens a database, so a dry run works on a
-    scratch copy (with the journal, to report what a real run would skip).
+    scratch copy.
     """
     if run.dry_run:
-        target = scratch / path.name
-        colmap.copy_database(path, target)
-        journal = colmap.journal_path(path)
-        if journal.exists():
-            shutil.copyfile(journal, colmap.journal_path(target))
-        return target, None
-    if run.output is not None:
+        with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
+            target = Path(scratch) / path.name
+            colmap.copy_database(path, target)
+            yield Target(target)
+    elif run.output is not None:
         if run.output.exists():
             raise DatabaseError(f"--output {run.output} exists; choose a new path")
         colmap.copy_database(path, run.output)
-        return run.output, None
-    if not run.backup:
-        return path, None
-    return path, str(colmap.backup_database(path))
+        yield Target(run.output)
+    elif run.backup and writes:
+        yield Target(path, *colmap.backup_database(path))
+    else:
+        yield Target(path)
+
+
+@contextlib.contextmanager
+def start_run(path: Path, run: VerifyRun) -> Iterator[None]:
+    """Check the database for this run. A run that writes into it holds its run lock, taken
+    before SQLite's write lock is probed, so that a second run never competes for SQLite's
+    lock with the writes of the first. A read-only or locked database serves a dry run or an
+    ``--output`` copy: they only read it."""
+    colmap.check_database(path, writable=False)
+    if not run.in_place:
+        yield
+        return
+    colmap.check_writable(path)
+    with colmap.exclusive_run(path):
+        colmap.check_write_lock_free(path)
+        yield
+
+
+def pending_pair_ids(path: Path, overwrite: bool) -> tuple[list[int], list[int]]:
+    """(every pair with raw matches, those to verify now), read without changing the file so
+    that a run with nothing to do neither backs up nor opens it with pycolmap."""
+    with colmap.open_read_only(path) as reader:
+        num_matches, num_inliers = reader.num_matches(), reader.num_inliers()
+    pair_ids = sorted(num_matches)
+    done = set() if overwrite else colmap.completed_pair_ids(path, num_matches, num_inliers)
+    return pair_ids, [pair_id for pair_id in pair_ids if pair_id not in done]
 
 
 def verify_database(
@@ -168,38 +214,38 @@ def verify_database(
     run = run or VerifyRun()
     path = Path(path)
     start = time.perf_counter()
-    colmap.check_database(path)
-    colmap.check_keypoints(path)
-    colmap.check_matches(path)
-    device = resolve_device(run.device)
-    model = load_model(options.weights, device)
-    with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
-        target, backup = prepare_target(path, run, Path(scratch))
-        report = VerifyReport(
-            database=str(path if run.dry_run else target),
-            dry_run=run.dry_run,
-            backup=backup,
-            mode=options.mode,
-            device=str(device),
-        )
-        if run.overwrite and not run.dry_run:
-            colmap.reset_journal(target)
-        with ColmapDatabase(target) as db:
-            run_batches(db, model, options, run, device, report, on_pair)
-            if options.use_graph:
-                check_view_graph(db, options, run.batch_size, report, on_graph)
+    with start_run(path, run):
+        colmap.check_keypoints(path)
+        colmap.check_matches(path)
+        device = resolve_device(run.device)
+        model = load_model(options.weights, device)
+        pair_ids, todo = pending_pair_ids(path, run.overwrite)
+        writes = bool(todo) or options.use_graph
+        with open_target(path, run, writes) as target:
+            report = VerifyReport(
+                database=str(path if run.dry_run else target.path),
+                pairs_total=len(pair_ids),
+                pairs_skipped=len(pair_ids) - len(todo),
+                dry_run=run.dry_run,
+                backup=target.backup and str(target.backup),
+                backup_made=target.backup_made,
+                mode=options.mode,
+                device=str(device),
+            )
+            if run.overwrite and not run.dry_run:
+                colmap.reset_journal(target.path)
+            if writes:
+                with ColmapDatabase(target.path) as db:
+                    run_batches(db, model, todo, options, run, device, report, on_pair)
+                    if options.use_graph:
+                        check_view_graph(db, options, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
     return report
 
 
-def run_batches(db, model, options, run, device, report, on_pair) -> None:
-    """Verify the pairs not yet done, one transaction (and journal line) per batch."""
+def run_batches(db, model, todo, options, run, device, report, on_pair) -> None:
+    """Verify the pairs ``todo``, one transaction (and journal line) per batch."""
     reader = PairReader(db)
-    pair_ids = db.pair_ids()
-    done = set() if run.overwrite else db.completed_pair_ids()
-    todo = [pair_id for pair_id in pair_ids if pair_id not in done]
-    report.pairs_total = len(pair_ids)
-    report.pairs_skipped = len(pair_ids) - len(todo)
     threads = run.num_threads or os.cpu_count() or 1
     with progress_bar(len(todo), run.progress) as progress, ThreadPoolExecutor(threads) as pool:
         for chunk_ids in batches(todo, run.batch_size):
@@ -260,19 +306,20 @@ def verify_view_graph(
     rule: VerifyOptions | None = None,
 ) -> VerifyReport:
     """The view-graph stage alone, on a database whose pairs are verified already (by
-    ``verify_database`` or by COLMAP): the same backup, dry-run and output rules. ``rule``
-    gives the estimation options and chance test that re-verified pairs pass."""
+    ``verify_database`` or by COLMAP): the same lock, backup, dry-run and output rules.
+    ``rule`` gives the estimation options and chance test that re-verified pairs pass."""
     run = run or VerifyRun()
     rule = replace(rule or VerifyOptions(), graph=options or GraphOptions())
     path = Path(path)
     start = time.perf_counter()
-    colmap.check_database(path)
-    with tempfile.TemporaryDirectory(prefix="scnet-sfm-") as scratch:
-        target, backup = prepare_target(path, run, Path(scratch))
+    with start_run(path, run), open_target(path, run, writes=True) as target:
         report = VerifyReport(
-            database=str(path if run.dry_run else target), dry_run=run.dry_run, backup=backup
+            database=str(path if run.dry_run else target.path),
+            dry_run=run.dry_run,
+            backup=target.backup and str(target.backup),
+            backup_made=target.backup_made,
         )
-        with ColmapDatabase(target) as db:
+        with ColmapDatabase(target.path) as db:
             check_view_graph(db, rule, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
     return report

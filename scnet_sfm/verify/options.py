@@ -82,3 +82,8 @@ class VerifyRun:
         if self.num_threads < 0:
             raise ConfigError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
         check_device_name(self.device)
+
+    @property
+    def in_place(self) -> bool:
+        """Whether the run writes into the input database (not a dry run, no ``output``)."""
+        return not self.dry_run and self.output is None
