@@ -22,7 +22,7 @@ from scnet_sfm.verify.graph import (
     ROTATION,
     GraphOptions,
     GraphPair,
-    calibrated_pairs,
+    read_view_graph,
     reject_inconsistent_pairs,
 )
 
@@ -339,8 +339,8 @@ def test_calibration_makes_rotations_fit_to_judge(tmp_path: Path) -> None:
     scene = uncalibrated_scene(tmp_path / "database.db")
     with ColmapDatabase(scene.database_path) as database:
         pair_ids = database.verified_pair_ids()
-        stored = calibrated_pairs(database, pair_ids, GraphOptions(calibrate=False))
-        calibrated = calibrated_pairs(database, pair_ids)
+        stored = read_view_graph(database, pair_ids, GraphOptions(calibrate=False)).pairs
+        calibrated = read_view_graph(database, pair_ids).pairs
         camera = database.cameras()[1]
         config = database.geometry(1, 2).config
     assert len(stored) == len(calibrated) == 45
@@ -360,9 +360,9 @@ def test_pairs_read_from_a_database_carry_counts_and_confidences(tmp_path: Path)
     scene = uncalibrated_scene(tmp_path / "database.db")
     with ColmapDatabase(scene.database_path) as database:
         first = min(database.verified_pair_ids())
-        pairs = calibrated_pairs(
+        pairs = read_view_graph(
             database, [first, 12345], GraphOptions(calibrate=False), confidences={first: 0.5}
-        )
+        ).pairs
         geometry = database.geometry(*pycolmap.pair_id_to_image_pair(first))
     assert [p.pair_id for p in pairs] == [first]  # a pair without geometry is left out
     assert pairs[0].num_inliers == len(geometry.inlier_matches)

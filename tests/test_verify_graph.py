@@ -3,6 +3,7 @@ counted in the report, and never touches raw matches."""
 
 from __future__ import annotations
 
+import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
@@ -11,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, load_journal
+from scnet_sfm.two_view import GeometryOptions
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
 from scnet_sfm.verify.graph import GraphOptions
 
@@ -56,13 +58,36 @@ def test_the_graph_removes_a_planted_wrong_pair_and_journals_it(verified):
     plant_wrong_rotation(path, *pycolmap.pair_id_to_image_pair(wrong))
     raw = raw_matches(path)
     decisions = []
-    report = verify_view_graph(path, NO_CALIBRATION, QUIET, on_graph=decisions.append)
-    assert (report.graph_pairs, report.graph_rejected) == (len(before), 1)
+    # An inlier floor no subset can reach: the pair cannot be re-verified, only rejected.
+    rule = VerifyOptions(geometry=GeometryOptions(min_num_inliers=10**6))
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET, decisions.append, rule=rule)
+    assert (report.graph_pairs, report.graph_rejected, report.graph_reverified) == (
+        len(before),
+        1,
+        0,
+    )
     assert set(decisions[0].rejected_pair_ids) == {wrong}
     with ColmapDatabase(path) as db:
         assert db.verified_pair_ids() == before - {wrong}
     assert load_journal(path)[wrong].num_inliers == 0  # a resumed run counts it as rejected
     assert raw_matches(path) == raw
+
+
+def test_a_rejected_pair_whose_matches_agree_with_the_graph_is_re_verified(verified):
+    path = verified.database_path
+    wrong = wrong_pair(verified)
+    image_ids = pycolmap.pair_id_to_image_pair(wrong)
+    with ColmapDatabase(path) as db:
+        true_rotation = db.geometry(*image_ids).cam2_from_cam1.rotation.matrix()
+    plant_wrong_rotation(path, *image_ids)  # its matches still hold the true geometry
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET)
+    assert (report.graph_rejected, report.graph_reverified) == (0, 1)
+    assert "re-verified 1" in report.summary()
+    with ColmapDatabase(path) as db:
+        recovered = db.geometry(*image_ids)
+    error = Rotation.from_matrix(recovered.cam2_from_cam1.rotation.matrix() @ true_rotation.T)
+    assert np.degrees(error.magnitude()) < 1.0
+    assert load_journal(path)[wrong].num_inliers == len(recovered.inlier_matches)
 
 
 def test_a_consistent_graph_loses_nothing_and_verify_resumes_with_the_stage(verified, tiny_weights):
@@ -91,7 +116,7 @@ def test_cli_graph_flag_and_dry_run(verified, tiny_weights):
     args += ["--set", "graph.calibrate=false"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
-    assert '"graph_rejected": 1' in result.output
+    assert '"graph_reverified": 1' in result.output
     with ColmapDatabase(path) as db:
         assert wrong in db.verified_pair_ids()  # a dry run changes nothing
 

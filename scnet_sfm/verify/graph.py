@@ -48,6 +48,7 @@ What rotations cannot see or settle:
 
 from __future__ import annotations
 
+import copy
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -60,6 +61,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ..colmap import ColmapDatabase
 from ..errors import ConfigError, GeometryError
+from ..two_view import GeometryOptions, estimate_geometry, explained_by_chance, is_verified
 
 # Why a pair was kept or rejected (GraphVerdict.reason).
 CONSISTENT = "consistent"  # kept: on a cycle of kept pairs and agrees with the rotations
@@ -575,12 +577,21 @@ def _average_rotations(
     return np.array([image.cam_from_world().rotation.matrix() for image in images])
 
 
-def calibrated_pairs(
+@dataclass(frozen=True)
+class ViewGraph:
+    """What :func:`read_view_graph` read: the pairs, and the cameras their rotations come
+    from (calibrated where calibration ran, else the database's), by camera id."""
+
+    pairs: list[GraphPair]
+    cameras: dict[int, pycolmap.Camera]
+
+
+def read_view_graph(
     database: ColmapDatabase,
     pair_ids: Iterable[int],
     options: GraphOptions | None = None,
     confidences: Mapping[int, float] | None = None,
-) -> list[GraphPair]:
+) -> ViewGraph:
     """The graph's view of verified pairs: their relative rotations, calibrated when
     ``options.calibrate`` is set.
 
@@ -609,14 +620,15 @@ def calibrated_pairs(
         confidences: optional ``GraphPair.confidence`` by pair id (default 1).
 
     Returns:
-        The pairs in ascending pair id order.
+        The pairs in ascending pair id order, and the cameras.
     """
     options = options or GraphOptions()
     confidences = confidences or {}
     stored = _stored_geometries(database, pair_ids)
     calibrated: dict[int, np.ndarray] = {}
+    cameras = database.cameras()
     if options.calibrate and stored:
-        calibrated = _calibrated_rotations(database, stored)
+        calibrated, cameras = _calibrated_rotations(database, stored)
     pairs = []
     for pair_id in sorted(stored):
         image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
@@ -632,7 +644,7 @@ def calibrated_pairs(
                 calibrated=pair_id in calibrated,
             )
         )
-    return pairs
+    return ViewGraph(pairs, cameras)
 
 
 def _stored_geometries(
@@ -650,15 +662,16 @@ def _stored_geometries(
 
 def _calibrated_rotations(
     database: ColmapDatabase, geometries: Mapping[int, pycolmap.TwoViewGeometry]
-) -> dict[int, np.ndarray]:
-    """cam2_from_cam1 rotations by pair id of the pairs pycolmap could calibrate."""
+) -> tuple[dict[int, np.ndarray], dict[int, pycolmap.Camera]]:
+    """cam2_from_cam1 rotations by pair id of the pairs posed with calibrated cameras, and
+    the cameras (the database's where calibration failed)."""
     calibration = pycolmap.ViewGraphCalibrationOptions()
     calibration.reestimate_relative_pose = False
     with tempfile.TemporaryDirectory(prefix="scnet-graph-") as folder:
         path = Path(folder) / "calibration.db"
         _write_scratch_database(database, geometries, path)
         if not pycolmap.calibrate_view_graph(path, calibration):
-            return {}
+            return {}, database.cameras()
         with pycolmap.Database.open(path) as scratch:
             cameras = {camera.camera_id: camera for camera in scratch.read_all_cameras()}
             pair_ids, results = scratch.read_two_view_geometries()
@@ -678,7 +691,7 @@ def _calibrated_rotations(
             geometry,
         ):
             rotations[pair_id] = geometry.cam2_from_cam1.rotation.matrix()
-    return rotations
+    return rotations, {**database.cameras(), **cameras}
 
 
 def _write_scratch_database(
@@ -700,3 +713,147 @@ def _write_scratch_database(
             )
         for pair_id, geometry in geometries.items():
             scratch.write_two_view_geometry(*image_pairs[pair_id], geometry)
+
+
+# --------------------------------------------------------------------------- a true minority
+
+# Samples of the two-point search for a translation under a known rotation: a clean pair of
+# matches among 10 % inliers is drawn with probability 0.01, so 2,000 draws miss it 2e-9 times.
+_TRANSLATION_SAMPLES = 2000
+
+
+def reverify_rejected(
+    database: ColmapDatabase,
+    graph: ViewGraph,
+    decision: GraphDecision,
+    geometry: GeometryOptions,
+    max_chance_probability: float,
+    options: GraphOptions | None = None,
+) -> dict[int, pycolmap.TwoViewGeometry]:
+    """New geometries for rejected pairs whose matches hold a true minority.
+
+    A pair the graph rejects may still overlap: its pairwise model (a doppelganger's, or a
+    wrong model of a wide baseline) just outvoted the true one. For each rejected pair the
+    averaged rotations predict a relative rotation; the raw matches that agree with it for
+    some translation (a two-point search, in the calibrated cameras) are estimated once more
+    by pycolmap, as COLMAP would, and the result is kept when it passes the pairwise tests
+    (inlier floor, chance test) and its own rotation agrees with the graph's.
+
+    Returns:
+        The new geometry by pair id, for the pairs that have one.
+    """
+    options = options or GraphOptions()
+    found = {}
+    for verdict in decision.verdicts:
+        if verdict.kept or verdict.averaged_rotation is None:
+            continue
+        candidate = _minority_geometry(database, graph, verdict, geometry)
+        if candidate is None:
+            continue
+        image_id1, image_id2 = pycolmap.pair_id_to_image_pair(verdict.pair_id)
+        cameras = _cameras_of(database, graph.cameras, image_id1, image_id2)
+        num_matches = len(_raw_matches(database, verdict.pair_id))
+        chance = explained_by_chance(
+            candidate, num_matches, *cameras, geometry.max_error_px, max_chance_probability
+        )
+        rotation = _calibrated_rotation(database, graph.cameras, image_id1, image_id2, candidate)
+        if chance or rotation is None:
+            continue
+        error = _angles_deg((rotation.T @ verdict.averaged_rotation)[None])[0]
+        if error <= options.max_rotation_error_deg:
+            found[verdict.pair_id] = candidate
+    return found
+
+
+def _minority_geometry(
+    database: ColmapDatabase, graph: ViewGraph, verdict: GraphVerdict, geometry: GeometryOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """pycolmap's geometry of the raw matches that agree with the graph's rotation, or None."""
+    image_id1, image_id2 = pycolmap.pair_id_to_image_pair(verdict.pair_id)
+    matches = _raw_matches(database, verdict.pair_id)
+    points1, points2 = database.keypoints(image_id1), database.keypoints(image_id2)
+    camera1, camera2 = _cameras_of(database, graph.cameras, image_id1, image_id2)
+    rays1 = _rays(camera1, points1[matches[:, 0]])
+    rays2 = _rays(camera2, points2[matches[:, 1]])
+    # A pixel threshold in normalized units, through the smaller focal length (the stricter).
+    threshold = geometry.max_error_px / min(
+        camera1.mean_focal_length(), camera2.mean_focal_length()
+    )
+    agree = _agreeing_with_rotation(rays1, rays2, verdict.averaged_rotation, threshold)
+    if agree.sum() < geometry.min_num_inliers:
+        return None
+    database_cameras = database.cameras()
+    images = database.images()
+    result = estimate_geometry(
+        database_cameras[images[image_id1].camera_id],
+        points1,
+        database_cameras[images[image_id2].camera_id],
+        points2,
+        matches[agree],
+        geometry,
+    )
+    return result if is_verified(result, geometry) else None
+
+
+def _agreeing_with_rotation(
+    rays1: np.ndarray, rays2: np.ndarray, rotation: np.ndarray, threshold: float
+) -> np.ndarray:
+    """(M,) bool: the largest set of matches that one translation t explains under the fixed
+    ``rotation`` (x2^T [t]x R x1 = 0, Sampson distance below ``threshold`` in normalized
+    units). Two matches fix t = a_i x a_j with a_k = (R x1_k) x x2_k; rays (M, 3) with z = 1;
+    non-finite rays never agree."""
+    finite = np.isfinite(rays1).all(axis=1) & np.isfinite(rays2).all(axis=1)
+    best = np.zeros(len(rays1), dtype=bool)
+    usable = np.flatnonzero(finite)
+    if len(usable) < 2:
+        return best
+    rotated = rays1 @ rotation.T
+    normals = np.cross(rotated, rays2)  # (M, 3): t . normal_k = 0 for an inlier
+    rng = np.random.default_rng(0)
+    samples = rng.choice(usable, size=(_TRANSLATION_SAMPLES, 2))
+    translations = np.cross(normals[samples[:, 0]], normals[samples[:, 1]])
+    norms = np.linalg.norm(translations, axis=1)
+    translations = translations[norms > 1e-12] / norms[norms > 1e-12, None]
+    for translation in translations:
+        inliers = finite & (_sampson(translation, rotation, rotated, rays2, normals) < threshold)
+        if inliers.sum() > best.sum():
+            best = inliers
+    return best
+
+
+def _sampson(translation, rotation, rotated, rays2, normals) -> np.ndarray:
+    """(M,) Sampson distance of each match to E = [t]x R (rays z = 1)."""
+    residual = normals @ translation
+    line2 = np.cross(translation, rotated)  # E x1
+    line1 = np.cross(rays2, translation) @ rotation  # E^T x2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.abs(residual) / np.sqrt(
+            line2[:, 0] ** 2 + line2[:, 1] ** 2 + line1[:, 0] ** 2 + line1[:, 1] ** 2
+        )
+
+
+def _raw_matches(database: ColmapDatabase, pair_id: int) -> np.ndarray:
+    (pair,) = database.iter_pairs([pair_id])
+    return pair.matches
+
+
+def _rays(camera: pycolmap.Camera, points: np.ndarray) -> np.ndarray:
+    """(N, 3) camera rays (z = 1) of pixel points; NaN where undistortion fails."""
+    normalized = np.asarray(camera.cam_from_img(points), dtype=np.float64).reshape(-1, 2)
+    return np.c_[normalized, np.ones(len(normalized))]
+
+
+def _cameras_of(database, cameras, image_id1: int, image_id2: int):
+    images = database.images()
+    return cameras[images[image_id1].camera_id], cameras[images[image_id2].camera_id]
+
+
+def _calibrated_rotation(database, cameras, image_id1, image_id2, geometry) -> np.ndarray | None:
+    """The geometry's cam2_from_cam1 rotation posed with the graph's cameras, or None."""
+    posed = copy.deepcopy(geometry)  # posing writes cam2_from_cam1
+    camera1, camera2 = _cameras_of(database, cameras, image_id1, image_id2)
+    if not pycolmap.estimate_two_view_geometry_pose(
+        camera1, database.keypoints(image_id1), camera2, database.keypoints(image_id2), posed
+    ):
+        return None
+    return posed.cam2_from_cam1.rotation.matrix()
