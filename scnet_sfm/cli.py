@@ -37,6 +37,33 @@ def user_errors(command):
     return wrapper
 
 
+def resumable(command):
+    """Ctrl-C in a command that resumes says so, instead of click's bare "Aborted!"."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except KeyboardInterrupt:
+            click.echo(
+                "\nInterrupted: finished work is kept; run the same command again to resume.",
+                err=True,
+            )
+            raise click.exceptions.Exit(130) from None
+
+    return wrapper
+
+
+def num_threads_option(what: str):
+    """``--num-threads`` means the same in every command: 0 is all cores."""
+    return click.option("--num-threads", type=click.IntRange(min=0), help=f"{what} (0: all cores)")
+
+
+def pycolmap_threads(value: int | None) -> int | None:
+    # pycolmap's options (ExtractionOptions, ...) write "all cores" as -1.
+    return -1 if value == 0 else value
+
+
 def preset_options(kind: str):
     """``--config`` and ``--set`` for a command whose options come from ``configs/<kind>/``."""
 
@@ -192,7 +219,7 @@ def model_info(preset: str, weights: str | None) -> None:
 @key_flags(VERIFY_FLAGS)
 @click.option("--device", type=_DEVICE_CHOICE, help="SC-Net's device (auto: CUDA if available)")
 @click.option("--batch-size", type=int, help="pairs per forward pass and transaction")
-@click.option("--num-threads", type=int, help="estimation threads (0: all cores)")
+@num_threads_option("estimation threads")
 @click.option("--overwrite", is_flag=True, help="re-verify pairs this tool already verified")
 @click.option("--dry-run", is_flag=True, help="report what would be written, write nothing")
 @click.option("--no-backup", is_flag=True, help="do not copy the database before changing it")
@@ -210,6 +237,7 @@ def model_info(preset: str, weights: str | None) -> None:
     "--rerun-pairs", default=100, show_default=True, help="most pairs logged (a fixed sample)"
 )
 @user_errors
+@resumable
 def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs, **flags) -> None:
     """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries.
 
@@ -260,7 +288,13 @@ def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs,
     type=click.Path(path_type=Path),
     help="also sweep SC-Net's logit threshold on the raw matches (F-score curve)",
 )
-@click.option("--device", type=_DEVICE_CHOICE, default="auto", show_default=True)
+@click.option(
+    "--device",
+    type=_DEVICE_CHOICE,
+    default="auto",
+    show_default=True,
+    help="SC-Net's device for --weights (auto: CUDA if available)",
+)
 @preset_options("evaluate")
 @click.option("--label-threshold", type=float, help="GT-inlier Sampson distance, px")
 @click.option("--min-overlap", type=int, help="shared points / GT inliers to overlap")
@@ -311,7 +345,7 @@ def evaluate(
 @click.argument("output", type=click.Path(path_type=Path))
 @preset_options("reconstruct")
 @key_flags(RECONSTRUCT_FLAGS)
-@click.option("--num-threads", "num_threads", type=int, help="CPU threads (-1: all)")
+@num_threads_option("CPU threads")
 @click.option("--overwrite", is_flag=True, help="map again, replacing OUTPUT's numbered models")
 @click.option("--rerun", type=click.Path(path_type=Path), help="write a rerun recording (.rrd)")
 @click.option("--spawn", is_flag=True, help="open a rerun viewer (where there is a display)")
@@ -337,7 +371,8 @@ def reconstruct(
     from .reconstruct import reconstruct as run_reconstruct
     from .viz import recording
 
-    values = pop_key_flags(flags, RECONSTRUCT_FLAGS) | {"num_threads": flags.pop("num_threads")}
+    threads = pycolmap_threads(flags.pop("num_threads"))
+    values = pop_key_flags(flags, RECONSTRUCT_FLAGS) | {"num_threads": threads}
     options = load_options(ReconstructOptions, "reconstruct", config, overrides, values)
     progress = not quiet and not as_json
     with recording(rerun, spawn=spawn, name="scnet-sfm reconstruct") as opened:
@@ -370,7 +405,7 @@ RUN_SECTIONS = {
     type=_DEVICE_CHOICE,
     help="extraction, matching and SC-Net; auto: CUDA where each library has it",
 )
-@click.option("--num-threads", type=int, help="CPU threads of extraction, matching, mapping")
+@num_threads_option("CPU threads of extraction, matching, verification and mapping")
 @click.option(
     "--overwrite",
     is_flag=True,
@@ -385,6 +420,7 @@ RUN_SECTIONS = {
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 @click.option("--quiet", is_flag=True, help="no progress")
 @user_errors
+@resumable
 def run_command(
     images: Path, workspace: Path, config, overrides, rerun, spawn, rerun_pairs, **flags
 ) -> None:
@@ -407,9 +443,11 @@ def run_command(
     for section in ("extraction", "matching"):
         values[f"{section}.device"] = device
     for section in ("extraction", "matching", "reconstruct"):
-        values[f"{section}.num_threads"] = num_threads
+        values[f"{section}.num_threads"] = pycolmap_threads(num_threads)
     options = load_options(RunOptions, "run", config, overrides, values)
-    verify_run = VerifyRun(**given(device=device, batch_size=flags.pop("batch_size")))
+    verify_run = VerifyRun(
+        **given(device=device, batch_size=flags.pop("batch_size"), num_threads=num_threads)
+    )
     with recording(rerun, spawn=spawn, name="scnet-sfm run") as opened:
         report = run(
             images,

@@ -14,7 +14,14 @@ import pycolmap
 from . import colmap
 from .device import check_device_name
 from .errors import ConfigError, MappingError
-from .stages import check_positive, colmap_errors, note, pycolmap_device, quiet_colmap
+from .stages import (
+    check_positive,
+    chunks,
+    colmap_errors,
+    progress_bar,
+    pycolmap_device,
+    quiet_colmap,
+)
 
 # Formats every COLMAP build reads; other files in the image folder are ignored.
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".pgm")
@@ -128,28 +135,42 @@ def extract_features(
     options = options or ExtractionOptions()
     database = Path(database)
     names = list_images(image_dir)
-    cameras_before = _extracted_images(database)
-    todo = [name for name in names if name not in cameras_before]
-    if todo:
-        reader_options = options.reader_options()
-        shared = set(cameras_before.values())
-        if options.single_camera and len(shared) == 1:
-            # pycolmap's single camera mode makes a new camera per call: join the first one.
-            reader_options.existing_camera_id = shared.pop()
-        note(progress, f"extracting SIFT features of {len(todo)} images")
-        with colmap_errors("feature extraction"), quiet_colmap():
-            pycolmap.extract_features(
-                database,
-                image_dir,
-                image_names=todo,
-                camera_mode=options.camera_mode(),
-                reader_options=reader_options,
-                extraction_options=options.extraction_options(),
-                device=pycolmap_device(options.device),
-            )
     extracted = _extracted_images(database)
+    todo = [name for name in names if name not in extracted]
+    with progress_bar(len(todo), progress, "extract", "image") as bar:
+        for chunk in chunks(todo):
+            _extract(database, Path(image_dir), chunk, options, extracted, quiet=not progress)
+            bar.update(len(chunk))
+            extracted = _extracted_images(database)
     unreadable = tuple(name for name in todo if name not in extracted)
     return ExtractionReport(len(names), len(todo) - len(unreadable), unreadable)
+
+
+def _extract(
+    database: Path,
+    image_dir: Path,
+    names: list[str],
+    options: ExtractionOptions,
+    extracted: dict[str, int],
+    *,
+    quiet: bool,
+) -> None:
+    """One pycolmap call on ``names``; ``extracted``: camera by image name, before it."""
+    reader_options = options.reader_options()
+    shared = set(extracted.values())
+    if options.single_camera and len(shared) == 1:
+        # pycolmap's single camera mode makes a new camera per call: join the first one.
+        reader_options.existing_camera_id = shared.pop()
+    with colmap_errors("feature extraction"), quiet_colmap(quiet):
+        pycolmap.extract_features(
+            database,
+            image_dir,
+            image_names=names,
+            camera_mode=options.camera_mode(),
+            reader_options=reader_options,
+            extraction_options=options.extraction_options(),
+            device=pycolmap_device(options.device),
+        )
 
 
 def _extracted_images(database: Path) -> dict[str, int]:

@@ -6,6 +6,7 @@ matches row yet. It never runs COLMAP's geometric verification: ``verify`` does 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,18 +104,20 @@ def match_features(
     options = options or MatchingOptions()
     database = Path(database)
     pairing = options.pairing_options()
-    with quiet_colmap():
+    with quiet_colmap(not progress):
         planned = colmap.planned_pair_ids(database, pairing)
     with colmap.open_read_only(database) as reader:
         missing = planned - reader.attempted_pair_ids()
     if missing:
+        # pycolmap matches a pairing in one call, without a callback: lines instead of a bar.
         note(progress, f"matching {len(missing)} image pairs ({options.method})")
-        match = _MATCH_FUNCTIONS[options.method]
-        with colmap_errors("feature matching"), quiet_colmap():
-            match(
+        start = time.perf_counter()
+        with colmap_errors("feature matching"), quiet_colmap(not progress):
+            _MATCH_FUNCTIONS[options.method](
                 database,
                 matching_options=options.matching_options(),
                 pairing_options=pairing,
                 device=pycolmap_device(options.device),
             )
+        note(progress, f"matched {len(missing)} pairs in {time.perf_counter() - start:.1f} s")
     return MatchingReport(options.method, len(planned), len(missing))

@@ -16,7 +16,7 @@ import pycolmap
 
 from . import colmap
 from .errors import ConfigError, DatabaseError, MappingError
-from .stages import colmap_errors, note, quiet_colmap
+from .stages import colmap_errors, note, progress_bar, quiet_colmap
 
 if TYPE_CHECKING:
     from .viz import Recording
@@ -219,14 +219,14 @@ def _map(
     if options.mapper == "global":
         # The global mapper registers all images at once: there is nothing to count.
         note(progress, f"global mapping of {num_images} images")
-        with colmap_errors("global mapping"), quiet_colmap():
+        with colmap_errors("global mapping"), quiet_colmap(not progress):
             return pycolmap.global_mapping(
                 database, image_dir, output_dir, options.global_options()
             )
     with (
         registration_bar(num_images, progress) as bar,
         colmap_errors("incremental mapping"),
-        quiet_colmap(),
+        quiet_colmap(not progress),
     ):
         return pycolmap.incremental_mapping(
             database,
@@ -241,6 +241,4 @@ def _map(
 def registration_bar(total: int, enabled: bool):
     """Counts registrations (an initial pair registers two images); with several models
     the count covers them all."""
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="image", desc="register", disable=not enabled, leave=False)
+    return progress_bar(total, enabled, "register", "image")

@@ -1,9 +1,10 @@
 """What the pycolmap stages (extract, match, reconstruct) share: device choice, COLMAP's log,
-its errors, progress lines, option checks."""
+its errors, progress lines and bars, option checks."""
 
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 from collections.abc import Iterator
 
@@ -45,11 +46,27 @@ def colmap_errors(stage: str) -> Iterator[None]:
         raise MappingError(f"{stage} failed: {error}") from error
 
 
+def chunks(items: list, count: int = 20) -> list[list]:
+    """``items`` in at most ``count`` runs of at least 16, for stages that pycolmap runs in
+    one call: a progress bar advances per run (each call sets up its threads or GPU again)."""
+    size = max(16, math.ceil(len(items) / count))
+    return [items[start : start + size] for start in range(0, len(items), size)]
+
+
+def progress_bar(total: int, enabled: bool, desc: str, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, desc=desc, disable=not enabled, leave=False)
+
+
 @contextlib.contextmanager
-def quiet_colmap() -> Iterator[None]:
-    """Hide COLMAP's INFO log while the stages run: the reports and progress bars say it."""
+def quiet_colmap(quiet: bool = False) -> Iterator[None]:
+    """Hide COLMAP's INFO log while the stages run: the reports and progress bars say it.
+    ``quiet`` (``--quiet``) hides its warnings too, Ceres' among them (Ceres logs through
+    COLMAP's glog)."""
     previous = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = pycolmap.logging.Level.WARNING.value
+    level = pycolmap.logging.Level.ERROR if quiet else pycolmap.logging.Level.WARNING
+    pycolmap.logging.minloglevel = level.value
     try:
         yield
     finally:

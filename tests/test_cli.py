@@ -115,3 +115,50 @@ def test_config_prints_a_preset_that_loads_back(tmp_path):
     again = CliRunner().invoke(main, ["config", "run", str(saved)])
     assert again.output.splitlines()[1:] == result.output.splitlines()[1:]
     assert "  mutual_nn: true\n" in result.output and "  overlap: 3\n" in result.output
+
+
+def fake_run(monkeypatch, error=None):
+    """Replace pipeline.run: returns the arguments `scnet-sfm run` passed, or raises ``error``."""
+    from scnet_sfm import pipeline
+
+    calls = []
+
+    def run(images, workspace, options, recording, **kwargs):
+        calls.append((options, kwargs))
+        if error is not None:
+            raise error
+        raise SystemExit(0)
+
+    monkeypatch.setattr(pipeline, "run", run)
+    return calls
+
+
+def test_ctrl_c_says_that_a_rerun_resumes(monkeypatch, tmp_path):
+    fake_run(monkeypatch, KeyboardInterrupt())
+    result = CliRunner().invoke(main, ["run", str(tmp_path), str(tmp_path / "ws")])
+    assert result.exit_code == 130
+    assert "run the same command again to resume" in result.output
+    assert "Aborted!" not in result.output
+
+
+@pytest.mark.parametrize(("given", "pycolmap", "verify"), [("0", -1, 0), ("3", 3, 3)])
+def test_num_threads_zero_is_all_cores_in_every_stage(
+    monkeypatch, tmp_path, given, pycolmap, verify
+):
+    calls = fake_run(monkeypatch)
+    CliRunner().invoke(main, ["run", str(tmp_path), str(tmp_path / "ws"), "--num-threads", given])
+    ((options, kwargs),) = calls
+    assert options.extraction.num_threads == options.reconstruct.num_threads == pycolmap
+    assert options.matching.num_threads == pycolmap
+    assert kwargs["verify_run"].num_threads == verify
+
+
+def test_thread_and_device_flags_have_one_meaning_and_help():
+    for name, command in main.commands.items():
+        for param in command.params:
+            if param.name == "num_threads":
+                assert "(0: all cores)" in param.help, name
+                negative = CliRunner().invoke(main, [name, "a", "b", "c", "--num-threads", "-1"])
+                assert negative.exit_code == 2, name
+            if param.name == "device":
+                assert param.help, name

@@ -16,7 +16,7 @@ import pytest
 from click.testing import CliRunner
 from conftest import rrd_entities, rrd_rows
 
-from scnet_sfm import match, pipeline
+from scnet_sfm import match, pipeline, stages
 from scnet_sfm import reconstruct as reconstruct_stage
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import open_read_only
@@ -333,7 +333,7 @@ def test_reconstruct_keeps_existing_models_unless_overwrite(finished_run, image_
 # --------------------------------------------------------------------------- stages
 
 
-def test_extraction_and_matching_resume_for_added_images(image_dir, tmp_path):
+def test_extraction_and_matching_resume_for_added_images(image_dir, tmp_path, capfd):
     names = sorted(p.name for p in image_dir.iterdir())
     images = tmp_path / "images"
     images.mkdir()
@@ -347,9 +347,13 @@ def test_extraction_and_matching_resume_for_added_images(image_dir, tmp_path):
     assert extract_features(database, images, known, progress=False).extracted == 5
     assert match_features(database, matching, progress=False).matched == 10
     shutil.copy(image_dir / names[-1], images / names[-1])
-    report = extract_features(database, images, known, progress=False)
+    capfd.readouterr()
+    report = extract_features(database, images, known)
     assert (report.extracted, report.skipped) == (1, 5)
-    assert match_features(database, matching, progress=False).matched == 5  # the new image's
+    assert match_features(database, matching).matched == 5  # the new image's
+    shown = capfd.readouterr().err
+    assert "extract: 100%" in shown and "1/1" in shown  # a progress bar
+    assert "matching 5 image pairs (exhaustive)" in shown and "matched 5 pairs in" in shown
     assert match_features(database, matching, progress=False).matched == 0
     with open_read_only(database) as reader:
         (camera,) = reader.cameras().values()
@@ -369,6 +373,15 @@ def test_sequential_matching_matches_planned_pairs_only(image_dir, tmp_path):
     assert match_features(database, sequential, progress=False).matched == 0
     with open_read_only(database) as reader:
         assert len(reader.attempted_pair_ids()) == NUM_IMAGES - 1
+
+
+def test_quiet_hides_colmap_and_ceres_warnings(capfd):
+    with stages.quiet_colmap(quiet=True):
+        pycolmap.logging.warning("hidden warning")
+    with stages.quiet_colmap():
+        pycolmap.logging.warning("shown warning")
+    shown = capfd.readouterr().err
+    assert "shown warning" in shown and "hidden warning" not in shown
 
 
 def test_reconstruct_refuses_unverified_database_and_missing_images(image_dir, tmp_path):
