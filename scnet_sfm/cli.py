@@ -462,6 +462,24 @@ def run_command(
     click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 
+@main.command("demo")
+@click.argument("workspace", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
+@click.option("--quiet", is_flag=True, help="no progress")
+@user_errors
+@resumable
+def demo_command(workspace: Path, as_json: bool, quiet: bool) -> None:
+    """Render a small scene with known cameras into WORKSPACE and run the whole chain on it.
+
+    No download and no data needed: prints the registered images and their pose error
+    against the true cameras, and writes WORKSPACE/demo.rrd (`rerun WORKSPACE/demo.rrd`).
+    """
+    from .demo import demo
+
+    report = demo(workspace, progress=not quiet and not as_json)
+    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+
+
 # Option classes by preset kind, for `scnet-sfm config` (module, class).
 _OPTION_CLASSES = {
     "run": ("pipeline", "RunOptions"),
