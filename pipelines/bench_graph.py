@@ -85,6 +85,9 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
 @click.option("--threads", default=2, show_default=True, help="pycolmap / OpenCV threads")
 @click.option("--seed", default=0, show_default=True, help="RANSAC seed of every method")
 @click.option("--fresh", is_flag=True, help="recompute every result (raw databases are kept)")
+@click.option(
+    "--report-only", is_flag=True, help="tabulate the cached results only; compute nothing"
+)
 @click.option("--output", type=click.Path(dir_okay=False, path_type=Path))
 @click.option(
     "--docs",
@@ -93,7 +96,7 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
 )
 def main(
     work, seeds, phototourism, strecha, max_image_size, matchings, methods, mappers,
-    weights, device, threads, seed, fresh, output, docs,
+    weights, device, threads, seed, fresh, report_only, output, docs,
 ) -> None:  # fmt: skip
     """Benchmark the view-graph stage on every scene given."""
     options = gb.BenchOptions(
@@ -118,14 +121,17 @@ def main(
             scenes += gb.strecha_scenes(strecha, threads)
         if not scenes:
             raise click.UsageError("no scene: give --rendered-seeds, --phototourism or --strecha")
-        results = gb.run_benchmark(scenes, options, lambda line: click.echo(line, err=True))
+        results = gb.run_benchmark(
+            scenes, options, lambda line: click.echo(line, err=True), compute=not report_only
+        )
     except ScnetError as error:
         raise click.ClickException(str(error)) from None
     header = (
         f"pycolmap {pycolmap.__version__}, CPU SIFT, {threads} threads, RANSAC seed {seed}, "
         f"SC-Net {options.weights.name if options.weights else 'shipped'} on "
         f"{resolve_device(device)}; this invocation {time.perf_counter() - start:.0f} s "
-        "(cached results reused). wrong = verified pairs with inlier precision < 0.5 "
+        f"({'a report of the cached results' if report_only else 'cached results reused'}). "
+        "wrong = verified pairs with inlier precision < 0.5 "
         "(rendered, Strecha) or across landmarks (Photo Tourism); true kept = verified true "
         "pairs (renderer's pairs.json, every Strecha pair, same-landmark photos) that are not "
         "wrong; both against COLMAP's on the same raw matches. graph cut = pairs the view-graph "

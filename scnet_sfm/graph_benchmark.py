@@ -34,12 +34,15 @@ a re-run after a kill only does what is missing.
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from . import baselines, colmap
 from . import evaluate as ev
@@ -384,15 +387,44 @@ def map_database(
     registered = mapped.reconstruction.num_reg_images()
     if gt is None:
         return MappingResult(mapper, images, registered, seconds=mapped.seconds)
-    scores = ev.evaluate_reconstruction(mapped.reconstruction, gt)
-    return MappingResult(
-        mapper,
-        images,
-        registered,
-        scores.centre_error_median,
-        scores.centre_error_max,
-        mapped.seconds,
-    )
+    median, high = centre_errors(mapped.reconstruction, gt)
+    return MappingResult(mapper, images, registered, median, high, mapped.seconds)
+
+
+def centre_errors(reconstruction, gt: ev.GroundTruth) -> tuple[float, float]:
+    """Median and max camera-centre error after a Sim(3) alignment
+    (``evaluate_reconstruction``); inf with fewer than 3 aligned images.
+
+    ``pycolmap.estimate_sim3d`` (which evaluate uses) returns None when the true centres are
+    exactly coplanar, as a rendered ring of cameras is; then the same least-squares
+    alignment (Umeyama) is computed here, since 3 non-collinear centres determine it.
+    """
+    scores = ev.evaluate_reconstruction(reconstruction, gt)
+    if math.isfinite(scores.centre_error_median) or scores.aligned_images < 3:
+        return scores.centre_error_median, scores.centre_error_max
+    images = {
+        image.name: image
+        for image in reconstruction.images.values()
+        if image.has_pose and image.name in gt.views
+    }
+    names = sorted(images)
+    source = np.array([images[n].projection_center() for n in names])
+    target = np.array([gt.views[n].cam_from_world.tgt_origin_in_src() for n in names])
+    errors = np.linalg.norm(umeyama(source, target)(source) - target, axis=1)
+    return float(np.median(errors)), float(errors.max())
+
+
+def umeyama(source: np.ndarray, target: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """The least-squares similarity ``target ~ s R source + t`` (Umeyama 1991), as a map."""
+    mean_source, mean_target = source.mean(axis=0), target.mean(axis=0)
+    centred_source, centred_target = source - mean_source, target - mean_target
+    u, d, vt = np.linalg.svd(centred_target.T @ centred_source / len(source))
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+    rotation = u @ sign @ vt
+    variance = (centred_source**2).sum(axis=1).mean()
+    scale = float(np.trace(np.diag(d) @ sign) / variance) if variance > 0 else 1.0
+    translation = mean_target - scale * rotation @ mean_source
+    return lambda points: scale * points @ rotation.T + translation
 
 
 def run_method(
@@ -461,8 +493,10 @@ def run_scene(
     options: BenchOptions,
     log: Callable[[str], None] = lambda _: None,
     run: Callable[..., MethodResult] = run_method,
+    compute: bool = True,
 ) -> list[MethodResult]:
-    """Every matching and method on one scene, each result from its cache where it has one."""
+    """Every matching and method on one scene, each result from its cache where it has one;
+    without ``compute``, only the cached results (what a report of a stopped run shows)."""
     gt = ev.load_ground_truth(scene.gt_path) if scene.gt_path else None
     key = cache_key(options)
     results = []
@@ -471,6 +505,9 @@ def run_scene(
         for method in options.methods:
             path = result_path(options.work, scene.name, matching, method)
             result = read_cached(path, key)
+            if result is None and not compute:
+                log(f"{scene.name} {matching} {method}: not run yet")
+                continue
             if result is None:
                 databases = databases or raw_databases(scene, options)
                 result = run(scene, matching, databases[matching], method, options, gt)
@@ -486,6 +523,7 @@ def run_benchmark(
     scenes: Sequence[BenchScene],
     options: BenchOptions,
     log: Callable[[str], None] = lambda _: None,
+    compute: bool = True,
 ) -> list[MethodResult]:
     """Every scene in turn (:func:`run_scene`); ``<work>/results.json`` holds all results."""
     names = [scene.name for scene in scenes]
@@ -493,7 +531,7 @@ def run_benchmark(
         raise ConfigError(f"scene names must be unique, got {names}")
     results = []
     for scene in scenes:
-        results += run_scene(scene, options, log)
+        results += run_scene(scene, options, log, compute=compute)
         write_results(options.work / "results.json", results)
     return results
 
@@ -599,6 +637,7 @@ __all__ = [
     "MethodResult",
     "PairCounts",
     "cache_key",
+    "centre_errors",
     "count_labelled",
     "count_predictions",
     "failures",
@@ -612,6 +651,7 @@ __all__ = [
     "run_method",
     "run_scene",
     "strecha_scenes",
+    "umeyama",
     "verified_pair_names",
     "write_cached",
 ]

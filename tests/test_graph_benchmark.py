@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from scnet_sfm import evaluate as ev
@@ -147,6 +148,20 @@ def test_options_reject_unknown_names(tmp_path: Path) -> None:
         gb.BenchOptions(tmp_path, mappers=("sequential",))
 
 
+def test_umeyama_aligns_coplanar_centres() -> None:
+    # The true centres of a rendered ring lie exactly in one plane (pycolmap's estimate_sim3d
+    # gives up on them); three non-collinear points determine the similarity.
+    angles = np.linspace(0, 2 * np.pi, 7, endpoint=False)
+    target = 13 * np.c_[np.sin(angles), np.zeros(7), np.cos(angles)]
+    c, s = np.cos(0.7), np.sin(0.7)
+    rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    source = (target - [1.0, 2.0, 3.0]) @ rotation / 4.0  # target = 4 R source + (1, 2, 3)
+    assert np.allclose(gb.umeyama(source, target)(source), target, atol=1e-9)
+    noisy = source + np.random.default_rng(0).normal(scale=0.01, size=source.shape)
+    residual = np.abs(gb.umeyama(noisy, target)(noisy) - target).max()
+    assert 0 < residual < 0.2
+
+
 # --------------------------------------------------------------------------- end to end
 
 
@@ -192,6 +207,9 @@ def test_one_scene_end_to_end(small_run) -> None:
         (mapping,) = row.mappings
         assert mapping.mapper == "incremental" and mapping.images == 8
         assert mapping.failure or 0 < mapping.registered <= 8
+        if mapping.registered >= 3:  # a ring of cameras: coplanar centres still align
+            assert math.isfinite(mapping.centre_error_median)
+            assert mapping.centre_error_median <= mapping.centre_error_max
     assert colmap_row.graph_rejected is None and colmap_row.graph_seconds is None
     assert graph_row.graph_rejected is not None and graph_row.graph_seconds >= 0
     assert graph_row.counts.verified <= scores.pairs
@@ -212,6 +230,9 @@ def test_a_rerun_only_does_what_is_missing(small_run) -> None:
     assert calls == []
     # A kill after COLMAP's result: only the graph method runs again.
     gb.result_path(options.work, scene.name, "ratio", "scnet+graph").unlink()
+    # A report of the stopped run shows what is cached and computes nothing.
+    assert gb.run_scene(scene, options, run=counting_run, compute=False) == results[:1]
+    assert calls == []
     again = gb.run_scene(scene, options, run=counting_run)
     assert calls == ["scnet+graph"]
     assert again[1].counts == results[1].counts  # same seeds, same decisions
