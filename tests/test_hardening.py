@@ -12,6 +12,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -286,3 +287,85 @@ def test_a_second_run_on_one_database_refuses_and_a_killed_run_leaves_no_lock(
     report = verify_database(path, VerifyOptions(weights=tiny_weights), QUIET)
     assert report.pairs_skipped + report.pairs_verified + report.pairs_rejected == 45
     assert not lock_path(path).exists()
+
+
+# ------------------------------------------------------------------------------- NaN
+
+
+def test_pairs_the_network_cannot_score_get_colmaps_estimation(synthetic_scene, tiny_weights):
+    path = synthetic_scene.database_path
+    with pycolmap.Database.open(path) as db:
+        for camera in db.read_all_cameras():  # no distortion: 1e30 px stays a finite ray
+            focal, cx, cy, _ = camera.params
+            camera.model = pycolmap.CameraModelId.SIMPLE_PINHOLE
+            camera.params = [focal, cx, cy]
+            db.update_camera(camera)
+        keypoints = np.asarray(db.read_keypoints(1)).copy()
+        keypoints[np.asarray(db.read_matches(1, 2))[0, 0], :2] = 1e30  # finite, absurd
+        db.update_keypoints(1, keypoints.astype(np.float32))
+        image1_pairs = sum(1 in pycolmap.pair_id_to_image_pair(p) for p in db.read_num_matches()[0])
+    report = verify_database(path, VerifyOptions(weights=tiny_weights), QUIET)
+    assert report.pairs_unscored == image1_pairs
+    assert report.pairs_verified == report.pairs_total  # COLMAP's estimation finds them
+    assert report.to_dict()["pairs_unscored"] == image1_pairs
+    assert f"{image1_pairs} pairs with non-finite network scores" in report.summary()
+    assert "non-finite" not in VerifyReport("x.db").summary()
+
+
+# ------------------------------------------------------------------------------- batch size
+
+
+def test_a_pairs_logits_do_not_depend_on_what_shares_its_batch(synthetic_scene, tiny_weights):
+    from scnet_sfm.colmap import ColmapDatabase
+    from scnet_sfm.inputs import PairReader
+    from scnet_sfm.verify.predict import load_model, predict_logits
+
+    model = load_model(tiny_weights, torch.device("cpu"))
+    with ColmapDatabase(synthetic_scene.database_path) as db:
+        reader = PairReader(db)
+        inputs = [reader.read(pair) for pair in db.iter_pairs()]
+    short = replace(inputs[1], corr=inputs[1].corr[:100])  # padded when batched with others
+    together = predict_logits(model, [inputs[0], short, inputs[2]], torch.device("cpu"))
+    for item, logits in zip([inputs[0], short, inputs[2]], together, strict=True):
+        alone = predict_logits(model, [item], torch.device("cpu"))[0]
+        assert alone.tobytes() == logits.tobytes()
+
+
+def geometries(path: Path) -> dict[int, tuple | None]:
+    """Every pair's stored geometry as bytes: config, inliers, F, E, H, relative pose."""
+    from scnet_sfm.colmap import ColmapDatabase
+
+    def as_bytes(value) -> bytes:
+        return b"" if value is None else np.asarray(value).tobytes()
+
+    with ColmapDatabase(path) as db:
+        stored = {p: db.geometry(*pycolmap.pair_id_to_image_pair(p)) for p in db.pair_ids()}
+    return {
+        pair_id: None
+        if g is None
+        else (
+            int(g.config),
+            as_bytes(g.inlier_matches),
+            as_bytes(g.F),
+            as_bytes(g.E),
+            as_bytes(g.H),
+            as_bytes(g.cam2_from_cam1.matrix() if g.cam2_from_cam1 else None),
+        )
+        for pair_id, g in stored.items()
+    }
+
+
+@pytest.mark.parametrize("mode", ["hybrid", "threshold"])
+def test_geometries_do_not_depend_on_batch_size_or_threads(
+    make_scene, tiny_weights, tmp_path, mode
+):
+    path = make_scene(inlier_match_ratio=0.4, images_per_camera=4).database_path  # 28 pairs
+    options = VerifyOptions(weights=tiny_weights, mode=mode)
+    written = {}
+    for batch_size, threads in ((2, 1), (16, 1), (16, 2)):
+        output = tmp_path / f"b{batch_size}-t{threads}.db"
+        run = VerifyRun(progress=False, batch_size=batch_size, num_threads=threads, output=output)
+        verify_database(path, options, run)
+        written[batch_size, threads] = geometries(output)
+    assert any(written[16, 1].values())
+    assert written[2, 1] == written[16, 1] == written[16, 2]

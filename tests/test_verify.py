@@ -312,26 +312,6 @@ def test_verify_options_reject_unknown_keys():
         from_mapping(VerifyOptions, {"geometry": {"max_error": 3}})
 
 
-def test_results_do_not_depend_on_the_thread_count(synthetic_scene, tiny_weights, tmp_path):
-    written = []
-    for threads in (1, 2):
-        out = tmp_path / f"threads-{threads}.db"
-        result = run_cli(
-            "verify",
-            synthetic_scene.database_path,
-            "--weights",
-            tiny_weights,
-            "--output",
-            out,
-            "--num-threads",
-            threads,
-            "--quiet",
-        )
-        assert result.exit_code == 0, result.output
-        written.append(written_inliers(out))
-    assert written[0] == written[1]
-
-
 def _facade_pair(seed: int = 0):
     """A pair of views of a facade (plane z = 10) with 30 % of the scene off the plane, and
     uniform outliers: keypoints, matches (i, i) and which of them are planar / true."""

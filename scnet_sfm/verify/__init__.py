@@ -48,7 +48,7 @@ from ..device import resolve_device
 from ..errors import DatabaseError
 from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches
 from ..stages import quiet_colmap
-from .decide import decide
+from .decide import decide, has_scores
 from .graph import (
     GraphDecision,
     GraphOptions,
@@ -83,6 +83,7 @@ class VerifyReport:
     pairs_skipped: int = 0
     pairs_verified: int = 0
     pairs_rejected: int = 0
+    pairs_unscored: int = 0
     inliers: int = 0
     matches: int = 0
     seconds: float = 0.0
@@ -110,6 +111,12 @@ class VerifyReport:
             f"{self.pairs_skipped} skipped (already verified) of {self.pairs_total}; "
             f"{counted(self.inliers, 'inlier')} of {counted(self.matches, 'match')}; "
             f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
+            + (
+                f"; {counted(self.pairs_unscored, 'pair')} with non-finite network scores "
+                "decided by COLMAP's plain estimation"
+                if self.pairs_unscored
+                else ""
+            )
             + (
                 f"; the view graph rejected {self.graph_rejected} of "
                 f"{counted(self.graph_pairs, 'verified pair')} and re-verified "
@@ -252,9 +259,10 @@ def run_batches(db, model, todo, options, run, device, report, on_pair) -> None:
             chunk = list(db.iter_pairs(chunk_ids))
             results = verify_chunk(model, reader, chunk, options, device, on_pair, pool)
             # A dry run writes too, into its scratch copy, so the graph stage sees its pairs.
-            write_journaled(db, [(p.image_id1, p.image_id2, g) for p, g in results])
-            for pair, geometry in results:
+            write_journaled(db, [(p.image_id1, p.image_id2, g) for p, g, _ in results])
+            for pair, geometry, scored in results:
                 report.matches += len(pair.matches)
+                report.pairs_unscored += not scored
                 if geometry is None:
                     report.pairs_rejected += 1
                 else:
@@ -326,11 +334,12 @@ def verify_view_graph(
 
 
 def verify_chunk(model, reader, chunk, options, device, on_pair, executor: ThreadPoolExecutor):
-    """Score one batch of pairs and decide each; returns [(ImagePair, geometry or None)].
+    """Score one batch of pairs and decide each; returns [(ImagePair, geometry or None,
+    whether the network scored it)].
 
     Pairs are decided in parallel threads (pycolmap's estimator releases the GIL, and each
     estimation is seeded, so results do not depend on the thread count); ``on_pair`` runs in
-    this thread, in pair order.
+    this thread, in pair order. A pair too small to score counts as scored: it is rejected.
     """
     scorable = [p for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
     inputs = [reader.read(p) for p in scorable]
@@ -344,10 +353,10 @@ def verify_chunk(model, reader, chunk, options, device, on_pair, executor: Threa
     )
     decided = {}
     for item, pair_logits, geometry in zip(inputs, logits, geometries, strict=True):
-        decided[item.pair.pair_id] = geometry
+        decided[item.pair.pair_id] = geometry, has_scores(pair_logits)
         if on_pair is not None:
             on_pair(item, pair_logits, geometry)
-    return [(p, decided.get(p.pair_id)) for p in chunk]
+    return [(p, *decided.get(p.pair_id, (None, True))) for p in chunk]
 
 
 def progress_bar(total: int, enabled: bool):

@@ -29,8 +29,14 @@ def decide(
     reader: PairReader, item: PairInput, logits: np.ndarray, options: VerifyOptions
 ) -> pycolmap.TwoViewGeometry | None:
     """Inliers and geometry of one pair, or None when the pair fails: too few inliers, or
-    so few for its number of matches that chance explains them (see the module docstring)."""
-    geometry = estimate_pair(reader, item, logits, options)
+    so few for its number of matches that chance explains them (see the module docstring).
+
+    A pair the network could not score (:func:`has_scores`) gets COLMAP's plain estimation
+    on all its matches, under the same chance test."""
+    if has_scores(logits):
+        geometry = estimate_pair(reader, item, logits, options)
+    else:
+        geometry = unguided_geometry(reader, item, options)
     if geometry is None or explained_by_chance(
         geometry,
         int(item.valid.sum()),
@@ -41,6 +47,26 @@ def decide(
     ):
         return None
     return geometry
+
+
+def has_scores(logits: np.ndarray) -> bool:
+    """Whether every logit is finite. Absurd input (keypoints at 1e30) makes the network answer
+    NaN, which would compare false with every cut and order PROSAC's samples at random."""
+    return bool(np.isfinite(logits).all())
+
+
+def unguided_geometry(
+    reader: PairReader, item: PairInput, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """COLMAP's own estimation on all the pair's usable matches, or None when it fails."""
+    cameras = (reader.camera(item.pair.image_id1), reader.camera(item.pair.image_id2))
+    matches = item.pair.matches[item.valid]
+    if len(matches) < options.geometry.min_num_inliers:
+        return None
+    geometry = estimate_geometry(
+        cameras[0], item.keypoints1, cameras[1], item.keypoints2, matches, options.geometry
+    )
+    return geometry if is_verified(geometry, options.geometry) else None
 
 
 def estimate_pair(

@@ -24,20 +24,24 @@ def load_model(weights: Path | None, device: torch.device) -> SCNet:
 def predict_logits(model: SCNet, inputs: list[PairInput], device: torch.device) -> list[np.ndarray]:
     """Inlier logits for each pair, scored whole (no match dropped). Returns [M_i] arrays.
 
-    Pairs are sorted by size and padded with a mask within a forward pass; the model is
-    invariant to that padding.
+    Each pair is scored alone, unpadded, so that its logits are the same bytes whatever else
+    the run scores: in a batch, other kernel shapes and summation orders moved them by 2e-5,
+    which reordered near ties in PROSAC's order and changed inliers with ``--batch-size``.
+    A pair the network cannot score gets NaN logits (:func:`score_pair`).
     """
-    logits: list[np.ndarray | None] = [None] * len(inputs)
-    order = sorted(range(len(inputs)), key=lambda i: len(inputs[i].corr))
-    longest = max((len(inputs[i].corr) for i in order), default=0)
-    corr = torch.zeros(len(order), longest, 4)
-    mask = torch.zeros(len(order), longest, dtype=torch.bool)
-    for row, index in enumerate(order):
-        count = len(inputs[index].corr)
-        corr[row, :count] = torch.from_numpy(inputs[index].corr)
-        mask[row, :count] = True
+    return [score_pair(model, item.corr, device) for item in inputs]
+
+
+def score_pair(model: SCNet, corr: np.ndarray, device: torch.device) -> np.ndarray:
+    """[M] logits of one pair's [M, 4] correspondences; NaN where the network fails.
+
+    Absurd but finite input (keypoints at 1e30) overflows inside the network into NaN, and the
+    weighted 8-point solver after each layer then fails to converge on CPU. verify does not use
+    that E: the pair is left to COLMAP's plain estimation (``decide``) rather than crash.
+    """
     with torch.inference_mode():
-        out = model(corr.to(device), mask.to(device))["logits"].float().cpu().numpy()
-    for row, index in enumerate(order):
-        logits[index] = out[row, : len(inputs[index].corr)]
-    return logits
+        try:
+            logits = model(torch.from_numpy(corr)[None].to(device))["logits"][0]
+        except torch.linalg.LinAlgError:
+            return np.full(len(corr), np.nan, dtype=np.float32)
+    return logits.float().cpu().numpy()
