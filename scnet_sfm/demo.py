@@ -103,12 +103,12 @@ class DemoReport:
         scores = self.scores
         lines = [
             self.run.summary(),
-            f"demo: {scores.registered_images} of {scores.gt_images} images registered; "
-            f"camera centres off by {scores.centre_error_median:.3f} (median) and "
-            f"{scores.centre_error_max:.3f} (max) scene units, the cameras standing "
-            f"{SCENE_DEPTH:g} from the scene centre; rotations off by "
-            f"{scores.rotation_error_median:.2f} deg (median), {scores.rotation_error_max:.2f} "
-            "deg (max)",
+            f"demo: {scores.registered_images} of {scores.gt_images} images registered",
+            f"  camera centres off by {scores.centre_error_median:.3f} (median), "
+            f"{scores.centre_error_max:.3f} (max) scene units; the cameras stand "
+            f"{SCENE_DEPTH:g} units from the scene centre",
+            f"  camera rotations off by {scores.rotation_error_median:.2f} deg (median), "
+            f"{scores.rotation_error_max:.2f} deg (max)",
         ]
         if self.recording is not None:
             lines.append(f"recording: {self.recording} (open it with `rerun {self.recording}`)")
