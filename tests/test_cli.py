@@ -5,6 +5,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import click
 import pytest
 from click.testing import CliRunner
 
@@ -158,7 +159,6 @@ def test_thread_and_device_flags_have_one_meaning_and_help():
         for param in command.params:
             if param.name == "num_threads":
                 assert "(0: all cores)" in param.help, name
-                negative = CliRunner().invoke(main, [name, "a", "b", "c", "--num-threads", "-1"])
-                assert negative.exit_code == 2, name
+                assert isinstance(param.type, click.IntRange) and param.type.min == 0, name
             if param.name == "device":
                 assert param.help, name
