@@ -20,6 +20,7 @@ from scnet_sfm.colmap import (
     append_journal,
     backup_database,
     check_database,
+    check_write_lock_free,
     copy_database,
     journal_path,
     load_journal,
@@ -137,6 +138,7 @@ def test_check_leaves_a_hot_wal_alone(synthetic_scene):
     before = folder_state(path)
     wal_before = Path(f"{path}-wal").read_bytes()
     check_database(path)
+    check_write_lock_free(path)  # what verify probes under its run lock
     assert folder_state(path) == before
     assert Path(f"{path}-wal").read_bytes() == wal_before
 

@@ -37,12 +37,10 @@ def check_database(path: str | os.PathLike[str], *, writable: bool = True) -> No
         with read_only_connection(path) as connection:
             check_colmap_schema(connection, path)
             _check_has_matches(connection, path)
-            # Probing while the read-only connection is open keeps the probe from being the
-            # last connection, which would checkpoint a leftover WAL into the file on close.
-            if writable:
-                _check_write_lock_free(path)
     except sqlite3.Error as error:
         raise DatabaseError(f"cannot use {path} as a COLMAP database: {error}") from error
+    if writable:
+        check_write_lock_free(path)
 
 
 def check_keypoints(path: str | os.PathLike[str]) -> None:
@@ -194,7 +192,11 @@ def check_writable(path: Path) -> None:
 def check_write_lock_free(path: Path) -> None:
     """Raise DatabaseError if another process (COLMAP) holds the database's write lock."""
     try:
-        with read_only_connection(path):  # not the last connection: see check_database
+        # Probing while a read-only connection has the WAL open (a connection opens it at its
+        # first read) keeps the probe from being the last connection, which would checkpoint
+        # a leftover WAL into the file on close.
+        with read_only_connection(path) as connection:
+            connection.execute("PRAGMA schema_version").fetchone()
             _check_write_lock_free(path)
     except sqlite3.Error as error:
         raise DatabaseError(f"cannot use {path} as a COLMAP database: {error}") from error
