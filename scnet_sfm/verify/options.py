@@ -58,11 +58,12 @@ class VerifyRun:
 
     Attributes:
         device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``, for SC-Net.
-        batch_size: pairs per forward pass and per database transaction.
+        batch_size: pairs per database transaction (each pair is scored alone).
         num_threads: threads for pycolmap's estimation (it releases the GIL); 0 = all cores.
         overwrite: re-verify pairs this tool already verified.
         dry_run: score and estimate but write nothing.
-        backup: copy the database before changing it in place.
+        backup: copy the database to ``<database>.bak`` before changing it in place; an
+            earlier run's backup there holds the original and is kept instead.
         output: write into a copy at this path instead of changing the input.
         progress: show a progress bar on stderr.
     """
