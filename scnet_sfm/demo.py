@@ -16,27 +16,22 @@ A second call resumes like ``run``: the scene is rendered once.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
 from . import viz
-from .data.doppelganger import GT_NAME, IMAGES_NAME
 from .data.rendered import (
     SCENE_DEPTH,
     RenderOptions,
     View,
     load_textures,
-    photometric,
     random_scene,
-    render_view,
-    shade,
 )
+from .data.scene_folder import GT_NAME, IMAGES_NAME, write_views
 from .evaluate import ReconstructionScores, evaluate_reconstruction, load_ground_truth
 from .extract import ExtractionOptions
 from .match import MatchingOptions
@@ -179,22 +174,6 @@ def render_demo_scene(folder: Path, options: DemoOptions) -> None:
     render = options.render_options()
     fov = math.radians(options.horizontal_fov_deg)
     patches = random_scene(rng, load_textures(render), render, fov)
-    (folder / IMAGES_NAME).mkdir(parents=True, exist_ok=True)
-    width, height = options.image_size
-    truth = {}
-    for index, view in enumerate(arc_views(options)):
-        name = f"view_{index:02d}.png"
-        light = rng.normal(size=3)
-        rendering = shade(
-            patches, render_view(patches, view, render), light / np.linalg.norm(light)
-        )
-        cv2.imwrite(str(folder / IMAGES_NAME / name), photometric(rng, rendering, render))
-        truth[name] = {
-            "K": view.K.tolist(),
-            "R": view.R.tolist(),
-            "t": view.t.tolist(),
-            "width": width,
-            "height": height,
-        }
-    # Written last: its presence says the scene is complete.
-    (folder / GT_NAME).write_text(json.dumps(truth, indent=1))
+    views = arc_views(options)
+    names = [f"view_{index:02d}.png" for index in range(len(views))]
+    write_views(folder, patches, views, names, render, rng)

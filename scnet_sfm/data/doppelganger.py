@@ -22,7 +22,6 @@ from dataclasses import dataclass, field, replace
 from itertools import combinations
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..errors import ConfigError
@@ -32,15 +31,11 @@ from .rendered import (
     RenderOptions,
     View,
     load_textures,
-    photometric,
-    render_view,
-    shade,
     transfer_errors,
 )
+from .scene_folder import IMAGES_NAME, write_views
 
-GT_NAME = "gt.json"
 PAIRS_NAME = "pairs.json"
-IMAGES_NAME = "images"
 # Pixels sampled per view to measure co-visibility (a grid; exact transfer is per pixel).
 _COVISIBILITY_STRIDE = 8
 
@@ -157,15 +152,7 @@ def write_scene(folder: str | Path, options: SceneOptions | None = None) -> Scen
     patches = building(load_textures(render), options, rng)
     views = ring_views(options, rng)
     names = tuple(f"view_{index:03d}.png" for index in range(len(views)))
-    (folder / IMAGES_NAME).mkdir(parents=True, exist_ok=True)
-    renderings = []
-    for name, view in zip(names, views, strict=True):
-        light = rng.normal(size=3)
-        rendering = shade(
-            patches, render_view(patches, view, render), light / np.linalg.norm(light)
-        )
-        cv2.imwrite(str(folder / IMAGES_NAME / name), photometric(rng, rendering, render))
-        renderings.append(rendering)
+    renderings = write_views(folder, patches, views, names, render, rng)
     true_pairs = frozenset(
         (names[i], names[j])
         for i, j in combinations(range(len(views)), 2)
@@ -175,21 +162,5 @@ def write_scene(folder: str | Path, options: SceneOptions | None = None) -> Scen
         )
         >= options.min_covisible_fraction
     )
-    _write_ground_truth(folder, names, views, options.image_size)
     (folder / PAIRS_NAME).write_text(json.dumps(sorted(true_pairs), indent=1))
     return Scene(folder, names, tuple(views), true_pairs)
-
-
-def _write_ground_truth(folder: Path, names, views, image_size: tuple[int, int]) -> None:
-    width, height = image_size
-    entries = {
-        name: {
-            "K": view.K.tolist(),
-            "R": view.R.tolist(),
-            "t": view.t.tolist(),
-            "width": width,
-            "height": height,
-        }
-        for name, view in zip(names, views, strict=True)
-    }
-    (folder / GT_NAME).write_text(json.dumps(entries, indent=1))
