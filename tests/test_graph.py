@@ -265,7 +265,7 @@ def test_ten_thousand_pairs_take_seconds(num_images: int, pair_share: float) -> 
     total = Counter(graph.labels.values())
     assert counts["random", False] >= 0.99 * total["random"]
     assert counts["true", True] >= 0.999 * total["true"]
-    assert seconds < 60  # 3-4 s on two shared cores
+    assert seconds < 30  # 3-4 s on two busy cores
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,7 @@ import numpy as np
 import pycolmap
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from threadpoolctl import threadpool_limits
 
 from ..colmap import ColmapDatabase
 from ..errors import ConfigError, GeometryError
@@ -569,7 +570,12 @@ def _average_rotations(
     # 0 turns pycolmap's own filter off: it would also drop every image outside the largest
     # component that remains, and the decision here needs the errors of all pairs.
     estimator.max_rotation_error_deg = 0.0
-    if not pycolmap.run_rotation_averaging(estimator, pose_graph, reconstruction, []):
+    # pycolmap's solver parallelizes with OpenMP, whose threads spin while they wait for work:
+    # on a busy 2-core machine that made averaging 1,000 images 20x slower (65 s against
+    # 3.6 s), and one thread is fast enough at this size.
+    with threadpool_limits(1, user_api="openmp"):
+        averaged = pycolmap.run_rotation_averaging(estimator, pose_graph, reconstruction, [])
+    if not averaged:
         return None
     images = [reconstruction.image(node + 1) for node in nodes.tolist()]
     if not all(image.has_pose for image in images):
