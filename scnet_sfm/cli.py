@@ -218,7 +218,7 @@ def model_info(preset: str, weights: str | None) -> None:
 @preset_options("verify")
 @key_flags(VERIFY_FLAGS)
 @click.option("--device", type=_DEVICE_CHOICE, help="SC-Net's device (auto: CUDA if available)")
-@click.option("--batch-size", type=int, help="pairs per forward pass and transaction")
+@click.option("--batch-size", type=int, help="pairs per transaction (each pair is scored alone)")
 @num_threads_option("estimation threads")
 @click.option("--overwrite", is_flag=True, help="re-verify pairs this tool already verified")
 @click.option("--dry-run", is_flag=True, help="report what would be written, write nothing")
@@ -398,7 +398,7 @@ RUN_SECTIONS = {
 @key_flags(EXTRACTION_FLAGS, "extraction")
 @key_flags(MATCHING_FLAGS, "matching")
 @key_flags(VERIFY_FLAGS, "verify")
-@click.option("--batch-size", type=int, help="pairs per SC-Net forward pass")
+@click.option("--batch-size", type=int, help="pairs per verify transaction")
 @key_flags(RECONSTRUCT_FLAGS, "reconstruct")
 @click.option(
     "--device",
