@@ -33,6 +33,7 @@ a re-run after a kill only does what is missing.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -46,12 +47,14 @@ import numpy as np
 
 from . import baselines, colmap
 from . import evaluate as ev
+from . import verify as verify_package
 from .errors import ConfigError, ScnetError
 from .extract import ExtractionOptions, extract_features
 from .match import MatchingOptions
 from .reconstruct import MAPPERS, ReconstructOptions
 from .two_view import GeometryOptions
 from .verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
+from .verify import graph as graph_module
 from .verify.graph import GraphOptions
 
 KINDS = ("rendered", "phototourism", "strecha")
@@ -241,6 +244,8 @@ class MethodResult:
         verify_seconds: verification wall time (the graph stage included).
         graph_seconds: the graph stage's time; None for methods without it.
         graph_rejected: pairs the graph stage rejected; None for methods without it.
+        graph_reverified: pairs the graph stage rejected and then re-verified with the
+            matches that agree with the graph (kept with a new geometry); None likewise.
         mappings: one per mapper.
         key: :func:`cache_key` of the settings it was made with.
     """
@@ -256,6 +261,7 @@ class MethodResult:
     graph_rejected: int | None
     mappings: tuple[MappingResult, ...]
     key: str = ""
+    graph_reverified: int | None = None
 
     def to_dict(self) -> dict:
         return ev.to_json(asdict(self))
@@ -310,10 +316,23 @@ class BenchOptions:
                 raise ConfigError(f"unknown {name} {unknown}; known: {list(known)}")
 
 
-def cache_key(options: BenchOptions) -> str:
-    """What a cached result depends on apart from its scene, matching and method."""
+def _source_hash(module) -> str:
+    return hashlib.sha1(Path(module.__file__).read_bytes()).hexdigest()[:12]
+
+
+# The graph stage as this process imported it: a result of a graph method made by other code
+# of the stage is stale (the stage is under development; a long run must not mix versions).
+GRAPH_SOURCE = "+".join(_source_hash(m) for m in (graph_module, verify_package))
+
+
+def cache_key(options: BenchOptions, method: str = "colmap") -> str:
+    """What a cached result depends on apart from its scene, matching and method: the
+    weights, the RANSAC seed, and for the graph methods the stage's options and source."""
     weights = options.weights.name if options.weights else "shipped"
-    return f"weights={weights} seed={options.geometry.random_seed} graph={options.graph!r}"
+    key = f"weights={weights} seed={options.geometry.random_seed}"
+    if method.endswith("+graph"):
+        key += f" graph={options.graph!r} source={GRAPH_SOURCE}"
+    return key
 
 
 def raw_databases(scene: BenchScene, options: BenchOptions) -> dict[str, Path]:
@@ -463,7 +482,8 @@ def run_method(
         None if report is None else report.graph_seconds,
         None if report is None else report.graph_rejected,
         mappings,
-        cache_key(options),
+        cache_key(options, method),
+        None if report is None else getattr(report, "graph_reverified", 0),
     )
 
 
@@ -471,13 +491,19 @@ def result_path(work: Path, scene: str, matching: str, method: str) -> Path:
     return work / "results" / scene / matching / f"{method}.json"
 
 
-def read_cached(path: Path, key: str) -> MethodResult | None:
-    """A cached result made with the same settings (``key``), else None."""
+def read_cached(path: Path, key: str | None) -> MethodResult | None:
+    """A cached result made with the same settings (``key``; None: any), else None."""
     try:
         result = MethodResult.from_dict(json.loads(path.read_text()))
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return result if result.key == key else None
+    return result if key is None or result.key == key else None
+
+
+def graph_sources(results: Sequence[MethodResult]) -> list[str]:
+    """The graph-stage sources (:data:`GRAPH_SOURCE`) the graph methods' results were made
+    with: one, unless a report shows results of several runs."""
+    return sorted({r.key.split("source=")[1] for r in results if "source=" in r.key})
 
 
 def write_cached(path: Path, result: MethodResult) -> None:
@@ -496,15 +522,15 @@ def run_scene(
     compute: bool = True,
 ) -> list[MethodResult]:
     """Every matching and method on one scene, each result from its cache where it has one;
-    without ``compute``, only the cached results (what a report of a stopped run shows)."""
+    without ``compute``, only the cached results, whatever settings made them (what a report
+    of a stopped run shows; :func:`graph_sources` says which stage made them)."""
     gt = ev.load_ground_truth(scene.gt_path) if scene.gt_path else None
-    key = cache_key(options)
     results = []
     databases = None
     for matching in options.matchings:
         for method in options.methods:
             path = result_path(options.work, scene.name, matching, method)
-            result = read_cached(path, key)
+            result = read_cached(path, cache_key(options, method) if compute else None)
             if result is None and not compute:
                 log(f"{scene.name} {matching} {method}: not run yet")
                 continue
@@ -580,7 +606,7 @@ TABLE_COLUMNS = (
     "wrong / COLMAP's",
     "true kept / COLMAP's",
     "AUC@5",
-    "graph cut",
+    "graph cut (re-verified)",
     "graph s",
     "verify s",
     "incr. reg",
@@ -605,7 +631,7 @@ def results_table(results: Sequence[MethodResult]) -> str:
             _share(r.counts.wrong, reference and reference.wrong),
             _share(r.counts.true_kept, reference and reference.true_kept),
             "-" if r.auc5 is None else f"{r.auc5:.1f}",
-            "-" if r.graph_rejected is None else str(r.graph_rejected),
+            "-" if r.graph_rejected is None else f"{r.graph_rejected} ({r.graph_reverified})",
             "-" if r.graph_seconds is None else f"{r.graph_seconds:.2f}",
             f"{r.verify_seconds:.1f}",
             _registered(incremental),
@@ -628,6 +654,7 @@ def failures(results: Sequence[MethodResult]) -> list[str]:
 
 
 __all__ = [
+    "GRAPH_SOURCE",
     "KINDS",
     "MATCHINGS",
     "METHODS",
@@ -641,6 +668,7 @@ __all__ = [
     "count_labelled",
     "count_predictions",
     "failures",
+    "graph_sources",
     "landmark_of",
     "phototourism_scene",
     "raw_databases",

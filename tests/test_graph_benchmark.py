@@ -105,7 +105,13 @@ def result(method: str, counts: gb.PairCounts, **kwargs) -> gb.MethodResult:
 def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
     rows = [
         result("colmap", gb.PairCounts(30, 20, 10)),
-        result("scnet+graph", gb.PairCounts(12, 2, 10), graph_seconds=0.5, graph_rejected=18),
+        result(
+            "scnet+graph",
+            gb.PairCounts(12, 2, 10),
+            graph_seconds=0.5,
+            graph_rejected=18,
+            graph_reverified=1,
+        ),
         result("colmap", gb.PairCounts(10, 0, 10), matching="mnn"),
     ]
     lines = gb.results_table(rows).splitlines()
@@ -114,7 +120,7 @@ def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
     columns = dict(zip(gb.TABLE_COLUMNS, graph, strict=True))
     assert columns["wrong / COLMAP's"] == "2 / 20 (10 %)"
     assert columns["true kept / COLMAP's"] == "10 / 10 (100 %)"
-    assert columns["graph cut"] == "18"
+    assert columns["graph cut (re-verified)"] == "18 (1)"
     assert columns["incr. reg"] == "8/8"
     assert columns["incr. err med / max"] == "0.01 / 0.05"
     assert columns["global reg"] == "failed"
@@ -137,6 +143,7 @@ def test_results_survive_json_with_infinite_errors(tmp_path: Path) -> None:
     assert back is not None and back.counts == row.counts
     assert back.mapping("incremental").centre_error_median is None
     assert gb.read_cached(path, "other settings") is None
+    assert gb.read_cached(path, None) == back  # a report takes any settings
     path.write_text('{"scene": ')  # a half-written file (not by write_cached) is no result
     assert gb.read_cached(path, "k") is None
 
@@ -212,6 +219,8 @@ def test_one_scene_end_to_end(small_run) -> None:
             assert mapping.centre_error_median <= mapping.centre_error_max
     assert colmap_row.graph_rejected is None and colmap_row.graph_seconds is None
     assert graph_row.graph_rejected is not None and graph_row.graph_seconds >= 0
+    assert graph_row.graph_reverified is not None
+    assert gb.graph_sources(results) == [gb.GRAPH_SOURCE]  # only the graph method has one
     assert graph_row.counts.verified <= scores.pairs
     saved = json.loads((options.work / "results.json").read_text())
     assert [row["method"] for row in saved] == ["colmap", "scnet+graph"]
