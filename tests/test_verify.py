@@ -476,3 +476,28 @@ def test_a_geometry_without_a_model_explains_exactly_its_own_inliers():
     matches = np.array([[0, 0], [1, 1], [2, 3], [3, 2]], np.uint32)
     explained = consistent_matches(geometry, points, points, matches, 4.0)
     assert explained.tolist() == [True, False, True, False]
+
+
+def test_logits_do_not_depend_on_torch_threads(synthetic_scene, tiny_weights):
+    """The network runs on one CPU thread whatever the process set, so that another machine's
+    core count cannot reorder PROSAC's near ties."""
+    import torch
+
+    from scnet_sfm.colmap import ColmapDatabase
+    from scnet_sfm.inputs import PairReader
+    from scnet_sfm.verify.predict import load_model, predict_logits
+
+    model = load_model(tiny_weights, torch.device("cpu"))
+    with ColmapDatabase(synthetic_scene.database_path) as db:
+        reader = PairReader(db)
+        inputs = [reader.read(pair) for pair in db.iter_pairs()]
+    previous = torch.get_num_threads()
+    try:
+        runs = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            runs.append(predict_logits(model, inputs, torch.device("cpu")))
+            assert torch.get_num_threads() == threads  # restored after scoring
+    finally:
+        torch.set_num_threads(previous)
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(*runs, strict=True))

@@ -3,6 +3,8 @@ it."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +30,28 @@ def predict_logits(model: SCNet, inputs: list[PairInput], device: torch.device) 
     the run scores: in a batch, other kernel shapes and summation orders moved them by 2e-5,
     which reordered near ties in PROSAC's order and changed inliers with ``--batch-size``.
     A pair the network cannot score gets NaN logits (:func:`score_pair`).
+
+    On the CPU the network runs on one thread, for the same reason (another thread count sums
+    in another order: one pair's inliers changed between 1 and 2 threads) and because idle
+    OpenMP threads spin: on a busy 2-core machine they made a whole ``verify`` 7x slower
+    (69 s against 10 s for 45 pairs) by taking the cores from pycolmap's estimation threads.
     """
-    return [score_pair(model, item.corr, device) for item in inputs]
+    with one_cpu_thread(device):
+        return [score_pair(model, item.corr, device) for item in inputs]
+
+
+@contextlib.contextmanager
+def one_cpu_thread(device: torch.device) -> Iterator[None]:
+    """torch on one CPU thread inside the block when ``device`` is the CPU."""
+    if device.type != "cpu":
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def score_pair(model: SCNet, corr: np.ndarray, device: torch.device) -> np.ndarray:
