@@ -1,5 +1,6 @@
 """The click layer: commands call the library and turn user errors into one line."""
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -84,23 +85,23 @@ def test_the_wheel_ships_presets_and_weights(tmp_path):
     """`--config loose` must work from a non-editable install: the presets are package data."""
     pytest.importorskip("setuptools")
     root = Path(__file__).parents[1]
+    # Built from a copy: an in-tree build leaves build/ behind, whose stale files a later
+    # wheel would ship.
+    source = tmp_path / "source"
+    for name in ("scnet_sfm", "configs"):
+        shutil.copytree(
+            root / name, source / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__")
+        )
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(root / name, source / name)
+    wheels = tmp_path / "wheels"
+    command = [sys.executable, "-m", "pip", "wheel", str(source), "--no-deps"]
     subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            str(root),
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(tmp_path),
-        ],
+        [*command, "--no-build-isolation", "-q", "-w", str(wheels)],
         check=True,
         capture_output=True,
     )
-    (wheel,) = tmp_path.glob("*.whl")
+    (wheel,) = wheels.glob("*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     presets = {p.relative_to(root).as_posix() for p in (root / "configs").glob("*/*.yaml")}
     assert presets and {f"scnet_sfm/{p}" for p in presets} <= names

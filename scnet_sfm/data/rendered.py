@@ -27,7 +27,7 @@ Labels (``distances`` of the pairs layout):
   however close to its epipolar line it lies; its distance is set to
   :data:`WRONG_MATCH_DISTANCE`. Keypoints off every surface keep the epipolar label.
 
-Network inputs are normalized with :func:`scnet_sfm.geometry.normalize_keypoints`, as verify
+Network inputs are normalized with :func:`scnet_sfm.two_view.normalize_keypoints`, as verify
 does; a share of pairs uses COLMAP's focal guess (1.2 * the longer image side) instead of the
 true focal length, as verify must for images without EXIF, and their ``E`` is then the
 matrix the 8-point algorithm sees in those coordinates.

@@ -6,7 +6,7 @@ the relative rotations around a cycle of true pairs compose to the identity (Zac
 2010), and true pairs agree with one set of global camera rotations (GLOMAP, ECCV 2024). Two
 functions, used in this order:
 
-- :func:`calibrated_pairs` reads the verified pairs of a database and recomputes their
+- :func:`read_view_graph` reads the verified pairs of a database and recomputes their
   relative rotations with focal lengths calibrated from the F matrices of the whole graph
   (``pycolmap.calibrate_view_graph``, run on a scratch database). Rotations from COLMAP's
   guessed focal (1.2 x the image size) are off by tens of degrees on some pairs, which the
@@ -43,7 +43,7 @@ What rotations cannot see or settle:
 - a loop without chords (each image matched only to the next) closed by a wrong pair:
   averaging spreads the loop's error over all its pairs, and they all go once their share
   exceeds ``max_rotation_error_deg``;
-- rotations from focal lengths that calibration cannot recover (see :func:`calibrated_pairs`).
+- rotations from focal lengths that calibration cannot recover (see :func:`read_view_graph`).
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ class GraphOptions:
             leave images where a wrong pair of the spanning tree that starts the averaging put
             them: on 1,000 images with 10,000 pairs, 30 % of them wrong, 5 rounds cut 114 of
             6,943 true pairs and 20 rounds none (tests/test_graph.py).
-        calibrate: calibrate focal lengths before reading rotations (:func:`calibrated_pairs`).
+        calibrate: calibrate focal lengths before reading rotations (:func:`read_view_graph`).
         seed: random seed of pycolmap's rotation averaging, for repeatable decisions.
     """
 
