@@ -35,15 +35,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import re
 import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 from . import baselines, colmap
 from . import evaluate as ev
@@ -412,38 +409,9 @@ def map_database(
 
 def centre_errors(reconstruction, gt: ev.GroundTruth) -> tuple[float, float]:
     """Median and max camera-centre error after a Sim(3) alignment
-    (``evaluate_reconstruction``); inf with fewer than 3 aligned images.
-
-    ``pycolmap.estimate_sim3d`` (which evaluate uses) returns None when the true centres are
-    exactly coplanar, as a rendered ring of cameras is; then the same least-squares
-    alignment (Umeyama) is computed here, since 3 non-collinear centres determine it.
-    """
+    (``evaluate_reconstruction``); inf with fewer than 3 aligned images."""
     scores = ev.evaluate_reconstruction(reconstruction, gt)
-    if math.isfinite(scores.centre_error_median) or scores.aligned_images < 3:
-        return scores.centre_error_median, scores.centre_error_max
-    images = {
-        image.name: image
-        for image in reconstruction.images.values()
-        if image.has_pose and image.name in gt.views
-    }
-    names = sorted(images)
-    source = np.array([images[n].projection_center() for n in names])
-    target = np.array([gt.views[n].cam_from_world.tgt_origin_in_src() for n in names])
-    errors = np.linalg.norm(umeyama(source, target)(source) - target, axis=1)
-    return float(np.median(errors)), float(errors.max())
-
-
-def umeyama(source: np.ndarray, target: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-    """The least-squares similarity ``target ~ s R source + t`` (Umeyama 1991), as a map."""
-    mean_source, mean_target = source.mean(axis=0), target.mean(axis=0)
-    centred_source, centred_target = source - mean_source, target - mean_target
-    u, d, vt = np.linalg.svd(centred_target.T @ centred_source / len(source))
-    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
-    rotation = u @ sign @ vt
-    variance = (centred_source**2).sum(axis=1).mean()
-    scale = float(np.trace(np.diag(d) @ sign) / variance) if variance > 0 else 1.0
-    translation = mean_target - scale * rotation @ mean_source
-    return lambda points: scale * points @ rotation.T + translation
+    return scores.centre_error_median, scores.centre_error_max
 
 
 def run_method(
@@ -679,7 +647,6 @@ __all__ = [
     "run_method",
     "run_scene",
     "strecha_scenes",
-    "umeyama",
     "verified_pair_names",
     "write_cached",
 ]

@@ -384,3 +384,23 @@ def test_cli_evaluate_sweeps_logits_with_weights(scene, random_weights, tmp_path
     assert result.exit_code == 0, result.output
     assert "SC-Net logit sweep: best mean per-pair F" in result.output
     assert (tmp_path / "f_score_vs_threshold.png").is_file()
+
+
+def test_umeyama_aligns_coplanar_centres() -> None:
+    """The true centres of a rendered ring lie in one plane, where pycolmap's estimate_sim3d
+    gives up; three non-collinear points determine the similarity."""
+    from scnet_sfm.evaluate.reconstruction import umeyama
+
+    angles = np.linspace(0, 2 * np.pi, 7, endpoint=False)
+    target = 13 * np.c_[np.sin(angles), np.zeros(7), np.cos(angles)]
+    c, s = np.cos(0.7), np.sin(0.7)
+    rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    source = (target - [1.0, 2.0, 3.0]) @ rotation / 4.0  # target = 4 R source + (1, 2, 3)
+    assert pycolmap.estimate_sim3d(source, target) is None
+    aligned = umeyama(source, target)
+    assert aligned.scale == pytest.approx(4.0)
+    assert np.allclose(np.array([aligned * point for point in source]), target, atol=1e-9)
+    noisy = source + np.random.default_rng(0).normal(scale=0.01, size=source.shape)
+    fit = umeyama(noisy, target)
+    residual = np.abs(np.array([fit * point for point in noisy]) - target).max()
+    assert 0 < residual < 0.2

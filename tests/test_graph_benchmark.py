@@ -7,7 +7,6 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from scnet_sfm import evaluate as ev
@@ -153,20 +152,6 @@ def test_options_reject_unknown_names(tmp_path: Path) -> None:
         gb.BenchOptions(tmp_path, methods=("colmap", "magic"))
     with pytest.raises(ConfigError, match="mapper"):
         gb.BenchOptions(tmp_path, mappers=("sequential",))
-
-
-def test_umeyama_aligns_coplanar_centres() -> None:
-    # The true centres of a rendered ring lie exactly in one plane (pycolmap's estimate_sim3d
-    # gives up on them); three non-collinear points determine the similarity.
-    angles = np.linspace(0, 2 * np.pi, 7, endpoint=False)
-    target = 13 * np.c_[np.sin(angles), np.zeros(7), np.cos(angles)]
-    c, s = np.cos(0.7), np.sin(0.7)
-    rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    source = (target - [1.0, 2.0, 3.0]) @ rotation / 4.0  # target = 4 R source + (1, 2, 3)
-    assert np.allclose(gb.umeyama(source, target)(source), target, atol=1e-9)
-    noisy = source + np.random.default_rng(0).normal(scale=0.01, size=source.shape)
-    residual = np.abs(gb.umeyama(noisy, target)(noisy) - target).max()
-    assert 0 < residual < 0.2
 
 
 # --------------------------------------------------------------------------- end to end

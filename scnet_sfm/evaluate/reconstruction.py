@@ -44,7 +44,11 @@ def align_to_ground_truth(
 ) -> tuple[pycolmap.Sim3d | None, list[str]]:
     """gt_from_reconstruction: least-squares Sim(3) (pycolmap.estimate_sim3d, Umeyama) of the
     registered camera centres onto the true ones; None when fewer than 3 images are common.
-    Returns the transform and the names of the images it was estimated from."""
+    Returns the transform and the names of the images it was estimated from.
+
+    pycolmap gives up (None) when the true centres lie exactly in one plane, as a rendered
+    ring or arc of cameras does; three non-collinear centres still determine the similarity,
+    so :func:`umeyama` computes the same least-squares fit then."""
     images = {
         image.name: image
         for image in reconstruction.images.values()
@@ -55,7 +59,21 @@ def align_to_ground_truth(
         return None, names
     source = np.array([images[n].projection_center() for n in names])
     target = np.array([gt.views[n].cam_from_world.tgt_origin_in_src() for n in names])
-    return pycolmap.estimate_sim3d(source, target), names
+    return pycolmap.estimate_sim3d(source, target) or umeyama(source, target), names
+
+
+def umeyama(source: np.ndarray, target: np.ndarray) -> pycolmap.Sim3d:
+    """The least-squares similarity with ``target ~ scale * R @ source + t`` (Umeyama 1991) of
+    (N, 3) point sets."""
+    mean_source, mean_target = source.mean(axis=0), target.mean(axis=0)
+    centred_source, centred_target = source - mean_source, target - mean_target
+    u, d, vt = np.linalg.svd(centred_target.T @ centred_source / len(source))
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+    rotation = u @ sign @ vt
+    variance = (centred_source**2).sum(axis=1).mean()
+    scale = float(np.trace(np.diag(d) @ sign) / variance) if variance > 0 else 1.0
+    translation = mean_target - scale * rotation @ mean_source
+    return pycolmap.Sim3d(scale, pycolmap.Rotation3d(rotation), translation)
 
 
 def evaluate_reconstruction(
