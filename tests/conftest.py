@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -169,3 +170,16 @@ def rrd_rows(path: Path, entity: str, column: str) -> list:
         if chunk.entity_path == entity and column in batch.schema.names:
             values.extend(batch.column(column).to_pylist())
     return values
+
+
+def wait_for_journal_lines(path: Path, process, lines: int, timeout_s: float = 120) -> None:
+    """Wait until the verify ``process`` has journaled ``lines`` batches of ``path`` (or has
+    ended, or the timeout passed): the moment a test interrupts or races it."""
+    from scnet_sfm.colmap import journal_path
+
+    journal = journal_path(path)
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and process.poll() is None:
+        if journal.exists() and journal.read_text().count("\n") >= lines:
+            return
+        time.sleep(0.01)

@@ -11,7 +11,6 @@ import shutil
 import sqlite3
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,9 +19,10 @@ import pycolmap
 import pytest
 import torch
 from click.testing import CliRunner
+from conftest import wait_for_journal_lines
 
 from scnet_sfm.cli import main
-from scnet_sfm.colmap import journal_path, lock_path, open_read_only
+from scnet_sfm.colmap import lock_path, open_read_only
 from scnet_sfm.errors import WeightsError
 from scnet_sfm.model import SCNet, SCNetConfig
 from scnet_sfm.model.weights import load_weights, save_weights
@@ -267,12 +267,7 @@ def test_a_second_run_on_one_database_refuses_and_a_killed_run_leaves_no_lock(
         command, env={**os.environ, "OMP_NUM_THREADS": "1"}, stderr=subprocess.PIPE
     )
     try:
-        journal = journal_path(path)
-        deadline = time.time() + 120
-        while time.time() < deadline and first.poll() is None:
-            if journal.exists() and journal.read_text().count("\n") >= 1:
-                break
-            time.sleep(0.01)
+        wait_for_journal_lines(path, first, 1)
         second = CliRunner().invoke(main, ["verify", str(path), "--weights", str(tiny_weights)])
         assert first.poll() is None, "the first run finished before the second started"
     finally:

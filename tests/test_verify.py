@@ -10,13 +10,13 @@ import signal
 import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import wait_for_journal_lines
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, journal_path
@@ -273,12 +273,7 @@ def test_kill_during_run_leaves_consistent_database_and_rerun_completes(
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    journal = journal_path(path)
-    deadline = time.time() + 120
-    while time.time() < deadline and process.poll() is None:
-        if journal.exists() and journal.read_text().count("\n") >= 3:
-            break
-        time.sleep(0.01)
+    wait_for_journal_lines(path, process, 3)
     assert process.poll() is None, "verify finished before it could be killed"
     process.send_signal(signal.SIGKILL)
     process.wait()
