@@ -137,9 +137,9 @@ def test_a_doppelganger_block_closes_its_triangles_and_averaging_finds_it() -> N
     graph = ring_scene(0)
     _, verdicts = graph.outcome()
     block = [v for pair_id, v in verdicts.items() if graph.labels[pair_id] == "doppelganger"]
-    # Most pairs of the block close every triangle they are in (the others share one with a
-    # random pair): voting alone could not find it, the loop around the building does.
-    assert np.median([v.consistent_share for v in block]) == 1
+    # The block closes its own triangles, so the beliefs trust it: the loop around the
+    # building finds it, through averaging.
+    assert np.median([v.belief for v in block]) > 0.99
     assert all(not v.kept and v.reason == ROTATION for v in block)
     assert all(80 < v.rotation_error_deg < 100 for v in block)
 
@@ -171,9 +171,9 @@ def test_voting_cleans_a_graph_with_more_wrong_than_true_pairs() -> None:
     assert counts == {("true", True): total["true"], ("random", False): total["random"]}
 
 
-def test_votes_report_triangles_and_errors() -> None:
-    """Five images, all pairs exact but one: it closes none of its 3 triangles, and each pair
-    that shares a triangle with it closes 2 of its 3."""
+def test_beliefs_report_triangles_and_errors() -> None:
+    """Five images, all pairs exact but one: it closes none of its 3 triangles and loses the
+    belief; each pair that shares a triangle with it closes 2 of its 3 and is trusted."""
     rng = np.random.default_rng(0)
     world_to_camera = [random_rotation(rng) for _ in range(5)]
     graph = LabelledGraph([], {})
@@ -183,12 +183,12 @@ def test_votes_report_triangles_and_errors() -> None:
             relative = random_rotation(rng) if wrong else world_to_camera[j] @ world_to_camera[i].T
             graph.add(i + 1, j + 1, relative, "random" if wrong else "true")
     _, verdicts = graph.outcome()
-    shares = {pair_id: v.consistent_share for pair_id, v in verdicts.items()}
+    beliefs = {pair_id: v.belief for pair_id, v in verdicts.items()}
     wrong_id = pycolmap.image_pair_to_pair_id(1, 2)
     assert {v.num_triangles for v in verdicts.values()} == {3}
-    assert shares[wrong_id] == 0
-    touching = [p.pair_id for p in graph.pairs if {p.image_id1, p.image_id2} & {1, 2}]
-    assert sorted(shares[p] for p in touching if p != wrong_id) == pytest.approx([2 / 3] * 6)
+    # Three failing triangles of trusted pairs: the prior odds (0.6 / 0.4) x 0.2^3.
+    assert beliefs[wrong_id] == pytest.approx(0.012, abs=0.001)
+    assert min(b for pair_id, b in beliefs.items() if pair_id != wrong_id) > 0.99
     assert verdicts[wrong_id].reason == ROTATION
     for pair in graph.pairs:
         verdict = verdicts[pair.pair_id]
@@ -215,8 +215,9 @@ def two_landmarks(num_cross_pairs: int) -> LabelledGraph:
 
 
 def test_several_pairs_between_landmarks_are_all_cut() -> None:
-    # Removing the worst one leaves the others on no cycle of what is kept, where no rotation
-    # can disagree with them; they are cut because their triangles contradicted them.
+    # At most one of them can be right (the pairs between their other ends close), so all
+    # lose the belief; none is on a cycle of what is kept, where no rotation could disagree
+    # with them, and they are cut as doubted.
     graph = two_landmarks(3)
     counts, _ = graph.outcome()
     assert counts == {("true", True): 20, ("cross", False): 3}
@@ -243,8 +244,10 @@ def test_invalid_pairs_and_options_are_reported() -> None:
         reject_inconsistent_pairs([pair, pair])
     with pytest.raises(ConfigError, match="max_rotation_error_deg"):
         GraphOptions(max_rotation_error_deg=0)
-    with pytest.raises(ConfigError, match="min_consistent_share"):
-        GraphOptions(min_consistent_share=1.5)
+    with pytest.raises(ConfigError, match="prior_right"):
+        GraphOptions(prior_right=1)
+    with pytest.raises(ConfigError, match="cycle_noise_deg"):
+        GraphOptions(cycle_noise_deg=0)
     assert reject_inconsistent_pairs([]).verdicts == ()
 
 

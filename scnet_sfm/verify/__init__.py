@@ -287,7 +287,7 @@ def check_view_graph(
         graph = read_view_graph(db, db.verified_pair_ids(), options.graph)
         decision = reject_inconsistent_pairs(graph.pairs, options.graph)
         recovered = reverify_rejected(
-            db, graph, decision, options.geometry, options.max_chance_probability, options.graph
+            db, graph, decision, options.geometry, options.max_chance_probability
         )
     items = [
         (*pycolmap.pair_id_to_image_pair(v.pair_id), recovered.get(v.pair_id))

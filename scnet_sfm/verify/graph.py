@@ -14,24 +14,28 @@ functions, used in this order:
   before calibration and none after.
 - :func:`reject_inconsistent_pairs` decides, without a database:
 
-  1. Triangle voting. Every pair is scored by the weighted share of its triangles that close
-     within ``max_cycle_error_deg``. Pairs below ``min_consistent_share`` are removed worst
-     first (in rounds: a pair goes once no worse pair shares a contradicting triangle with
-     it), the triangles they were in stop counting, and the rest are scored again. Worst
-     first matters: a true pair that shares triangles with wrong ones scores low only until
-     those are gone.
+  1. Loop constraints (Zach, Klopschitz and Pollefeys, CVPR 2010). Each pair is right or
+     wrong, and a triangle of right pairs closes to within noise, while one with a wrong pair
+     closes no better than a random rotation. Mean-field inference over all triangles gives
+     each pair's belief (probability of being right): a triangle that fails counts against a
+     pair only as far as its two other pairs are believed. So a pair whose failing triangles
+     all run through doubtful pairs keeps its prior (the single true pair of a landmark seen
+     twice, matched to many others), while several pairs that cannot all be right because
+     strong pairs between their other ends close (many photos of one landmark matched to
+     one photo of another) all lose it.
   2. Rotation averaging (``pycolmap.run_rotation_averaging``: L1, then IRLS) on each
-     connected component of what voting kept, and GLOMAP's filter: a pair is kept when its
-     relative rotation is within ``max_rotation_error_deg`` of what the global rotations
-     predict. Every pair is measured, so a true pair that voting removed comes back.
-     Averaging and filtering repeat until nothing changes.
-  3. Voting is a heuristic, so averaging also starts from all pairs, and the outcome that
+     connected component of the believed pairs, and GLOMAP's filter: a pair is kept when its
+     relative rotation is within a threshold of what the global rotations predict (the
+     larger of ``max_rotation_error_deg`` and ``rotation_error_scale`` x the median error of
+     the kept pairs: rotations of internet photos with guessed focal lengths are off by
+     several degrees, Strecha's by a fraction of one). Every pair is measured, so a true pair
+     that the beliefs doubted comes back. Averaging and filtering repeat until nothing
+     changes.
+  3. The beliefs may be wrong, so averaging also starts from all pairs, and the outcome that
      keeps more pair weight wins.
 
   A pair on no cycle of the kept pairs (a bridge) cannot disagree with any rotations and is
-  kept, unless its own triangles contradicted it: then nothing is left that could confirm
-  it (e.g. the last of several photos of one landmark matched to another; the others were
-  removed first).
+  kept, unless its belief is below one half: then nothing is left that could confirm it.
 
 What rotations cannot see or settle:
 - a repeated structure seen under the same rotation (a facade shifted by one window bay):
@@ -42,7 +46,7 @@ What rotations cannot see or settle:
   tests/test_graph.py shows);
 - a loop without chords (each image matched only to the next) closed by a wrong pair:
   averaging spreads the loop's error over all its pairs, and they all go once their share
-  exceeds ``max_rotation_error_deg``;
+  exceeds the threshold;
 - rotations from focal lengths that calibration cannot recover (see :func:`read_view_graph`).
 """
 
@@ -79,45 +83,61 @@ class GraphOptions:
     """Settings of the view-graph stage.
 
     Attributes:
-        max_cycle_error_deg: a triangle of pairs is consistent when its three relative rotations
-            compose to within this angle of the identity (the first probe of issue 13: 5).
-        min_consistent_share: a pair whose weighted share of consistent triangles is below
-            this is contradicted: voting removes such pairs worst first, and one left on no
-            cycle of the kept pairs is rejected; 0 turns both off.
+        cycle_noise_deg: per-axis spread of a triangle of right pairs: its cycle error (the
+            angle of R_ac^T R_bc R_ab) follows a Maxwell distribution of this scale.
+        cycle_outlier_share: share of triangles of right pairs that fail all the same (a
+            rotation spoilt by a bad focal length or a near-degenerate pair). It bounds what
+            one failing triangle can say against a pair.
+        prior_right: belief in a pair before its triangles are read: it passed the pairwise
+            test. A pair whose belief ends below one half is doubted.
         max_triangles_per_pair: a pair votes with at most this many triangles (those through
             its strongest neighbours), which bounds the work on dense graphs.
         max_rotation_error_deg: a pair on a cycle is kept when its relative rotation is within
-            this angle of the averaged global rotations (GLOMAP's default: 10).
+            this angle of the averaged global rotations (GLOMAP's default: 10), or within
+            ``rotation_error_scale`` x the median error of the kept pairs where that is more.
+        rotation_error_scale: see ``max_rotation_error_deg``.
         max_iterations: rounds of rotation averaging and filtering (GLOMAP runs 2).
         l1_iterations: L1 rounds of pycolmap's rotation averaging before its IRLS. GLOMAP's 5
             leave images where a wrong pair of the spanning tree that starts the averaging put
             them: on 1,000 images with 10,000 pairs, 30 % of them wrong, 5 rounds cut 114 of
             6,943 true pairs and 20 rounds none (tests/test_graph.py).
         calibrate: calibrate focal lengths before reading rotations (:func:`read_view_graph`).
+        calibration_start: calibration starts from this multiple of each camera's focal
+            length. COLMAP's guess (1.2 x the image size) lies above most real focal lengths,
+            and started there pycolmap's calibration can stop in a minimum near it (Strecha:
+            1,670 px or the guess itself against a true 1,380; started at 0.6 x, 1,345-1,387).
         seed: random seed of pycolmap's rotation averaging, for repeatable decisions.
     """
 
-    max_cycle_error_deg: float = 5.0
-    min_consistent_share: float = 0.5
+    cycle_noise_deg: float = 5.0
+    cycle_outlier_share: float = 0.2
+    prior_right: float = 0.6
     max_triangles_per_pair: int = 50
     max_rotation_error_deg: float = 10.0
+    rotation_error_scale: float = 4.0
     max_iterations: int = 3
     l1_iterations: int = 20
     calibrate: bool = True
+    calibration_start: float = 0.6
     seed: int = 0
 
     def __post_init__(self) -> None:
         positive = {
-            "max_cycle_error_deg": self.max_cycle_error_deg,
+            "cycle_noise_deg": self.cycle_noise_deg,
             "max_rotation_error_deg": self.max_rotation_error_deg,
+            "rotation_error_scale": self.rotation_error_scale,
+            "calibration_start": self.calibration_start,
         }
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"{name} must be > 0, got {value}")
-        if not 0 <= self.min_consistent_share <= 1:
-            raise ConfigError(
-                f"min_consistent_share must be in [0, 1], got {self.min_consistent_share}"
-            )
+        open_unit = {
+            "cycle_outlier_share": self.cycle_outlier_share,
+            "prior_right": self.prior_right,
+        }
+        for name, value in open_unit.items():
+            if not 0 < value < 1:
+                raise ConfigError(f"{name} must be in (0, 1), got {value}")
         at_least_one = {
             "max_triangles_per_pair": self.max_triangles_per_pair,
             "max_iterations": self.max_iterations,
@@ -188,8 +208,9 @@ class GraphVerdict:
         kept: whether it stays verified.
         reason: ``consistent``, ``bridge`` or ``unjudged`` (kept); ``rotation`` or
             ``unsupported`` (rejected); see the module docstring.
-        num_triangles: triangles it voted with (before any removal).
-        consistent_share: weighted share of those that close; NaN without triangles.
+        num_triangles: triangles it is in.
+        belief: probability that it is right given its triangles (``prior_right`` without
+            any).
         rotation_error_deg: angle between its rotation and the averaged global rotations; NaN
             when no averaging covered both images.
         averaged_rotation: (3, 3) cam2_from_cam1 that the averaged global rotations predict,
@@ -201,16 +222,18 @@ class GraphVerdict:
     kept: bool
     reason: str
     num_triangles: int
-    consistent_share: float
+    belief: float
     rotation_error_deg: float
     averaged_rotation: np.ndarray | None
 
 
 @dataclass(frozen=True)
 class GraphDecision:
-    """The stage's verdicts, one per input pair in input order."""
+    """The stage's verdicts, one per input pair in input order, and the rotation error up to
+    which a pair agreed with the averaged rotations."""
 
     verdicts: tuple[GraphVerdict, ...]
+    max_rotation_error_deg: float = GraphOptions.max_rotation_error_deg
 
     @property
     def rejected_pair_ids(self) -> frozenset[int]:
@@ -282,75 +305,96 @@ def reject_inconsistent_pairs(
         return GraphDecision(())
     graph = _Graph.from_pairs(pairs)
     triangles = _triangles(graph, options.max_triangles_per_pair)
-    consistent = _cycle_errors(graph.rotations, triangles) < options.max_cycle_error_deg
-    num_triangles, share = _vote_shares(graph, triangles, consistent, np.ones(len(triangles), bool))
-    voted = _peel(graph, triangles, consistent, options.min_consistent_share)
-    contradicted = share < options.min_consistent_share  # NaN (no triangle): not contradicted
-    # Voting is a heuristic clean-up: where it removed pairs, averaging also starts from all
-    # pairs, and the hypothesis that keeps more pair weight wins. Noisy true triangles can
-    # make voting remove enough true pairs around a doppelganger block for the block to win
-    # the averaging; averaging all pairs is robust to many wrong pairs on its own.
-    starts = [voted] if voted.all() else [voted, np.ones_like(voted)]
-    results = [_filter_by_averaging(graph, start, contradicted, options) for start in starts]
-    result = max(results, key=lambda r: graph.weights[r.kept].sum())
-    reasons = _reasons(graph, result, options)
+    belief = _beliefs(graph, triangles, _cycle_errors(graph.rotations, triangles), options)
+    doubted = belief < 0.5
+    result = _filter_by_averaging(graph, ~doubted, doubted, options)
+    if doubted.any():
+        # Averaging also starts from all pairs, under the same threshold (a mostly wrong
+        # start would measure a loose one), and the outcome that keeps more pair weight
+        # wins: averaging all pairs is robust to many wrong pairs on its own, and noisy true
+        # triangles can doubt enough true pairs around a doppelganger block for the block to
+        # win an averaging that starts without them.
+        everything = _filter_by_averaging(
+            graph, np.ones_like(doubted), doubted, options, result.threshold
+        )
+        result = max((result, everything), key=lambda r: graph.weights[r.kept].sum())
+    reasons = _reasons(graph, result)
+    num_triangles = np.bincount(triangles.ravel(), minlength=graph.num_edges)
     verdicts = tuple(
         GraphVerdict(
             pair.pair_id,
             bool(result.kept[e]),
             reasons[e],
             int(num_triangles[e]),
-            float(share[e]),
+            float(belief[e]),
             float(result.errors[e]),
             None if np.isnan(result.errors[e]) else result.averaged[e],
         )
         for e, pair in enumerate(pairs)
     )
-    return GraphDecision(verdicts)
+    return GraphDecision(verdicts, result.threshold)
 
 
 @dataclass(frozen=True)
 class _Filtered:
     """Per edge: kept (E,), the rotation the averaged global rotations predict (E, 3, 3) and
     its angle to the edge's own (E,), both NaN where no averaging covered both nodes, and
-    whether averaging failed on the edge's component (E,)."""
+    whether averaging failed on the edge's component (E,); and the error up to which an edge
+    agreed."""
 
     kept: np.ndarray
     averaged: np.ndarray
     errors: np.ndarray
     unjudged: np.ndarray
+    threshold: float
 
 
 def _filter_by_averaging(
-    graph: _Graph, start: np.ndarray, contradicted: np.ndarray, options: GraphOptions
+    graph: _Graph,
+    start: np.ndarray,
+    doubted: np.ndarray,
+    options: GraphOptions,
+    threshold: float | None = None,
 ) -> _Filtered:
     """Average rotations over the kept pairs and keep the pairs that agree with them, or that
-    no averaging could judge and no triangle contradicts; then reject the contradicted pairs
-    that are on no cycle of what is kept (nothing can confirm them). Repeat until nothing
-    changes.
+    no averaging could judge and that are not doubted; then reject the doubted pairs that are
+    on no cycle of what is kept (nothing can confirm them). Repeat until nothing changes.
 
     Args:
         start: (E,) pairs the first averaging uses.
-        contradicted: (E,) pairs whose triangles mostly do not close.
+        doubted: (E,) pairs whose belief is below one half.
+        threshold: the rotation error up to which a pair agrees; None measures it on the
+            kept pairs of each round (:func:`_rotation_threshold`).
     """
     kept = start
+    fixed = threshold
     for _ in range(options.max_iterations):
         averaged, unjudged = _averaged_relative_rotations(graph, kept, options)
         with np.errstate(invalid="ignore"):
             errors = _angles_deg(np.swapaxes(graph.rotations, 1, 2) @ averaged)
-        unseen = (np.isnan(errors) & ~contradicted) | (unjudged & kept)
-        agree = (errors <= options.max_rotation_error_deg) | unseen
+        threshold = fixed or _rotation_threshold(errors[kept], options)
+        unseen = (np.isnan(errors) & ~doubted) | (unjudged & kept)
+        agree = (errors <= threshold) | unseen
         # Removing a bridge breaks no cycle, so one pass leaves no new bridges behind.
-        updated = agree & ~(contradicted & _bridges(graph, agree))
+        updated = agree & ~(doubted & _bridges(graph, agree))
         if np.array_equal(updated, kept):
             break
         kept = updated
-    return _Filtered(kept, averaged, errors, unjudged)
+    return _Filtered(kept, averaged, errors, unjudged, threshold)
 
 
-def _reasons(graph: _Graph, result: _Filtered, options: GraphOptions) -> list[str]:
+def _rotation_threshold(kept_errors: np.ndarray, options: GraphOptions) -> float:
+    """The larger of ``max_rotation_error_deg`` and ``rotation_error_scale`` x the median
+    error of the kept pairs that averaging measured."""
+    measured = kept_errors[np.isfinite(kept_errors)]
+    if not len(measured):
+        return options.max_rotation_error_deg
+    return max(options.max_rotation_error_deg, options.rotation_error_scale * np.median(measured))
+
+
+def _reasons(graph: _Graph, result: _Filtered) -> list[str]:
     """Reason of each pair's verdict (the module's CONSISTENT ... UNSUPPORTED)."""
-    disagrees = result.errors > options.max_rotation_error_deg
+    disagrees = result.errors > result.threshold
     rejected = np.where(disagrees, ROTATION, UNSUPPORTED)
     judged = np.where(result.unjudged, UNJUDGED, CONSISTENT)
     kept = np.where(_bridges(graph, result.kept), BRIDGE, judged)
@@ -407,59 +451,59 @@ def _angles_deg(rotations: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
 
 
-def _vote_shares(
-    graph: _Graph, triangles: np.ndarray, consistent: np.ndarray, alive: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """(E,) live triangles per edge and (E,) their weighted share that closes (NaN for none).
-
-    A triangle counts for an edge with the weight of the weaker of its other two edges:
-    it is only as trustworthy as its least trusted witness."""
-    weights = graph.weights[triangles]
-    witness = np.stack(
-        [
-            np.minimum(weights[:, 1], weights[:, 2]),
-            np.minimum(weights[:, 0], weights[:, 2]),
-            np.minimum(weights[:, 0], weights[:, 1]),
-        ],
-        axis=1,
-    )[alive]
-    edges = triangles[alive].ravel()
-    count = np.bincount(edges, minlength=graph.num_edges)
-    total = np.bincount(edges, witness.ravel(), graph.num_edges)
-    support = np.bincount(edges, (witness * consistent[alive, None]).ravel(), graph.num_edges)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return count, np.where(count > 0, support / total, np.nan)
-
-
-def _peel(
-    graph: _Graph, triangles: np.ndarray, consistent: np.ndarray, min_share: float
+def _beliefs(
+    graph: _Graph, triangles: np.ndarray, cycle_errors: np.ndarray, options: GraphOptions
 ) -> np.ndarray:
-    """(E,) edges that survive voting.
+    """(E,) probability that each edge is right (see the module docstring, step 1).
 
-    Each round removes the edges whose share is below ``min_share`` and that rank worst
-    (lowest share, then lowest weight) in every live inconsistent triangle they are in; a
-    removed edge's triangles stop counting. The worst edge overall always qualifies, so each
-    round removes something; removing only local minima keeps a true edge from being removed
-    for a conflict that a worse edge of the same triangle explains.
+    Edges are independent binary variables with prior ``prior_right``; a triangle of right
+    edges contributes the likelihood ratio r of its cycle error (right against random), any
+    other triangle 1. Mean field: an edge's log-odds is its prior's plus, over its triangles,
+    log(1 + b1 b2 (r - 1)) with b1, b2 the beliefs in the triangle's other edges; updated
+    with damping until the beliefs settle.
     """
-    alive_edge = np.ones(graph.num_edges, dtype=bool)
-    alive = np.ones(len(triangles), dtype=bool)
-    while True:
-        _, share = _vote_shares(graph, triangles, consistent, alive)
-        candidate = alive_edge & (share < min_share)  # NaN (no live triangle) never qualifies
-        if not candidate.any():
-            return alive_edge
-        rank = np.empty(graph.num_edges, dtype=np.int64)
-        rank[
-            np.lexsort((np.arange(graph.num_edges), graph.weights, np.nan_to_num(share, nan=2)))
-        ] = np.arange(graph.num_edges)
-        conflicts = triangles[alive & ~consistent]
-        ranks = rank[conflicts]
-        not_worst = (ranks != ranks.min(axis=1, keepdims=True)).ravel()
-        beaten = np.bincount(conflicts.ravel(), not_worst, graph.num_edges) > 0
-        removed = candidate & ~beaten
-        alive_edge &= ~removed
-        alive &= alive_edge[triangles].all(axis=1)
+    prior = np.full(graph.num_edges, options.prior_right)
+    if not len(triangles):
+        return prior
+    ratio = _closure_likelihood_ratio(cycle_errors, options)
+    log_prior = np.log(prior / (1 - prior))
+    belief = prior
+    others = ((1, 2), (0, 2), (0, 1))
+    for _ in range(_MEAN_FIELD_ROUNDS):
+        corner = belief[triangles]
+        log_odds = log_prior.copy()
+        for column, (i, j) in enumerate(others):
+            evidence = np.log1p(corner[:, i] * corner[:, j] * (ratio - 1))
+            log_odds += np.bincount(triangles[:, column], evidence, graph.num_edges)
+        updated = 1 / (1 + np.exp(-log_odds))
+        if np.abs(updated - belief).max() < 1e-6:
+            return updated
+        belief = (belief + updated) / 2  # damping: plain updates can oscillate
+    return belief
+
+
+# Mean-field rounds at most; beliefs settle in a few dozen on the benchmark graphs.
+_MEAN_FIELD_ROUNDS = 200
+# A ratio cap: a cycle error of exactly 0 is not infinitely more likely than one of 0.1 degree.
+_MAX_LIKELIHOOD_RATIO = 1e6
+
+
+def _closure_likelihood_ratio(cycle_errors: np.ndarray, options: GraphOptions) -> np.ndarray:
+    """(T,) density of each cycle error for a triangle of right pairs (a Maxwell distribution
+    of scale ``cycle_noise_deg``, mixed with ``cycle_outlier_share`` of random rotations) over
+    its density for a random rotation, (1 - cos t) / pi."""
+    angle = np.radians(cycle_errors)
+    scale = np.radians(options.cycle_noise_deg)
+    # Maxwell over random, written so that t = 0 is finite: (1 - cos t) = t^2 sinc^2(t/2pi)/2.
+    maxwell_over_random = (
+        2
+        * np.sqrt(2 * np.pi)
+        * np.exp(-(angle**2) / (2 * scale**2))
+        / (scale**3 * np.sinc(angle / (2 * np.pi)) ** 2)
+    )
+    outlier = options.cycle_outlier_share
+    ratio = (1 - outlier) * maxwell_over_random + outlier
+    return np.minimum(ratio, _MAX_LIKELIHOOD_RATIO)
 
 
 def _bridges(graph: _Graph, mask: np.ndarray) -> np.ndarray:
@@ -629,28 +673,54 @@ def read_view_graph(
         The pairs in ascending pair id order, and the cameras.
     """
     options = options or GraphOptions()
-    confidences = confidences or {}
     stored = _stored_geometries(database, pair_ids)
-    calibrated: dict[int, np.ndarray] = {}
-    cameras = database.cameras()
-    if options.calibrate and stored:
-        calibrated, cameras = _calibrated_rotations(database, stored)
+    guessed = ViewGraph(_graph_pairs(stored, {}, confidences or {}), database.cameras())
+    if not (options.calibrate and stored):
+        return guessed
+    rotations, cameras = _calibrated_rotations(database, stored, options.calibration_start)
+    calibrated = ViewGraph(_graph_pairs(stored, rotations, confidences or {}), cameras)
+    # Calibration from few F matrices per camera (one camera per internet photo) can end far
+    # from the truth, and then the database's guess gives the better rotations: the cameras
+    # whose triangles close better win. True triangles close near 0 and random ones near
+    # 120 degrees, so a low quantile measures the true ones while a quarter of them are true.
+    guessed_error, calibrated_error = (
+        _closure_error(graph.pairs, options.max_triangles_per_pair)
+        for graph in (guessed, calibrated)
+    )
+    return guessed if guessed_error < calibrated_error else calibrated
+
+
+def _graph_pairs(
+    stored: Mapping[int, pycolmap.TwoViewGeometry],
+    calibrated: Mapping[int, np.ndarray],
+    confidences: Mapping[int, float],
+) -> list[GraphPair]:
+    """GraphPairs in ascending pair id order, with the calibrated rotation where there is one
+    and the stored one elsewhere."""
     pairs = []
     for pair_id in sorted(stored):
-        image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
         rotation = calibrated.get(pair_id, stored[pair_id].cam2_from_cam1.rotation.matrix())
         pairs.append(
             GraphPair(
                 pair_id,
-                image_id1,
-                image_id2,
+                *pycolmap.pair_id_to_image_pair(pair_id),
                 rotation,
                 len(stored[pair_id].inlier_matches),
                 confidences.get(pair_id, 1.0),
                 calibrated=pair_id in calibrated,
             )
         )
-    return ViewGraph(pairs, cameras)
+    return pairs
+
+
+def _closure_error(pairs: Sequence[GraphPair], max_triangles_per_pair: int) -> float:
+    """The 25th percentile of the pairs' triangle cycle errors in degrees; NaN without one (a
+    NaN never wins the comparison in :func:`read_view_graph`)."""
+    graph = _Graph.from_pairs(pairs)
+    triangles = _triangles(graph, max_triangles_per_pair)
+    if not len(triangles):
+        return float("nan")
+    return float(np.percentile(_cycle_errors(graph.rotations, triangles), 25))
 
 
 def _stored_geometries(
@@ -667,15 +737,16 @@ def _stored_geometries(
 
 
 def _calibrated_rotations(
-    database: ColmapDatabase, geometries: Mapping[int, pycolmap.TwoViewGeometry]
+    database: ColmapDatabase, geometries: Mapping[int, pycolmap.TwoViewGeometry], start: float
 ) -> tuple[dict[int, np.ndarray], dict[int, pycolmap.Camera]]:
     """cam2_from_cam1 rotations by pair id of the pairs posed with calibrated cameras, and
-    the cameras (the database's where calibration failed)."""
+    the cameras (the database's where calibration failed); calibration starts from ``start``
+    x the focal length of each camera without a prior one."""
     calibration = pycolmap.ViewGraphCalibrationOptions()
     calibration.reestimate_relative_pose = False
     with tempfile.TemporaryDirectory(prefix="scnet-graph-") as folder:
         path = Path(folder) / "calibration.db"
-        _write_scratch_database(database, geometries, path)
+        _write_scratch_database(database, geometries, path, start)
         if not pycolmap.calibrate_view_graph(path, calibration):
             return {}, database.cameras()
         with pycolmap.Database.open(path) as scratch:
@@ -701,16 +772,23 @@ def _calibrated_rotations(
 
 
 def _write_scratch_database(
-    database: ColmapDatabase, geometries: Mapping[int, pycolmap.TwoViewGeometry], path: Path
+    database: ColmapDatabase,
+    geometries: Mapping[int, pycolmap.TwoViewGeometry],
+    path: Path,
+    start: float,
 ) -> None:
-    """What calibrate_view_graph reads without pose re-estimation: cameras and images (ids
-    kept) and the pairs' stored geometries."""
+    """What calibrate_view_graph reads without pose re-estimation: cameras (focal lengths
+    without a prior scaled by ``start``) and images (ids kept) and the pairs' stored
+    geometries."""
     image_pairs = {pair_id: pycolmap.pair_id_to_image_pair(pair_id) for pair_id in geometries}
     image_ids = sorted({image_id for pair in image_pairs.values() for image_id in pair})
     images = database.images()
     with pycolmap.Database.open(path) as scratch, pycolmap.DatabaseTransaction(scratch):
         for camera_id in sorted({images[image_id].camera_id for image_id in image_ids}):
-            scratch.write_camera(database.cameras()[camera_id], use_camera_id=True)
+            camera = copy.deepcopy(database.cameras()[camera_id])
+            if not camera.has_prior_focal_length:
+                camera.params[camera.focal_length_idxs()] *= start
+            scratch.write_camera(camera, use_camera_id=True)
         for image_id in image_ids:
             image = images[image_id]
             scratch.write_image(
@@ -734,7 +812,6 @@ def reverify_rejected(
     decision: GraphDecision,
     geometry: GeometryOptions,
     max_chance_probability: float,
-    options: GraphOptions | None = None,
 ) -> dict[int, pycolmap.TwoViewGeometry]:
     """New geometries for rejected pairs whose matches hold a true minority.
 
@@ -748,7 +825,6 @@ def reverify_rejected(
     Returns:
         The new geometry by pair id, for the pairs that have one.
     """
-    options = options or GraphOptions()
     found = {}
     for verdict in decision.verdicts:
         if verdict.kept or verdict.averaged_rotation is None:
@@ -766,7 +842,7 @@ def reverify_rejected(
         if chance or rotation is None:
             continue
         error = _angles_deg((rotation.T @ verdict.averaged_rotation)[None])[0]
-        if error <= options.max_rotation_error_deg:
+        if error <= decision.max_rotation_error_deg:
             found[verdict.pair_id] = candidate
     return found
 
