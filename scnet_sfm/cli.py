@@ -145,7 +145,7 @@ VERIFY_FLAGS = (
     KeyFlag(
         "--graph/--no-graph",
         "use_graph",
-        "then reject the pairs the view graph contradicts (experimental, off by default)",
+        "then reject the pairs the view graph contradicts (on by default)",
     ),
 )
 RECONSTRUCT_FLAGS = (

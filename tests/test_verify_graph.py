@@ -3,6 +3,8 @@ counted in the report, and never touches raw matches."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pycolmap
 import pytest
@@ -10,6 +12,7 @@ from click.testing import CliRunner
 from conftest import rrd_entities, rrd_rows
 from scipy.spatial.transform import Rotation
 
+from scnet_sfm import colmap
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, load_journal
 from scnet_sfm.two_view import GeometryOptions
@@ -36,7 +39,9 @@ def plant_wrong_rotation(path, image_id1: int, image_id2: int) -> None:
 @pytest.fixture
 def verified(make_scene, tiny_weights):
     scene = make_scene(num_cameras=3, images_per_camera=3, inlier_match_ratio=0.8)
-    verify_database(scene.database_path, VerifyOptions(weights=tiny_weights), QUIET)
+    verify_database(
+        scene.database_path, VerifyOptions(weights=tiny_weights, use_graph=False), QUIET
+    )
     return scene
 
 
@@ -102,9 +107,23 @@ def test_a_consistent_graph_loses_nothing_and_verify_resumes_with_the_stage(veri
     assert report.to_dict()["graph_rejected"] == 0
 
 
-def test_the_stage_is_off_unless_asked(verified, tiny_weights):
-    report = verify_database(verified.database_path, VerifyOptions(weights=tiny_weights), QUIET)
-    assert report.graph_pairs == 0 and "view graph" not in report.summary()
+def test_the_stage_runs_by_default_once_and_again_after_an_interruption(verified, tiny_weights):
+    path = verified.database_path
+    options = VerifyOptions(weights=tiny_weights, graph=NO_CALIBRATION)
+    assert VerifyOptions().use_graph
+    first = verify_database(path, options, QUIET)  # every pair done: only the stage runs
+    assert first.graph_pairs > 0 and "view graph" in first.summary()
+    assert colmap.graph_is_current(path)
+    journal = colmap.journal_path(path).read_bytes()
+    again = verify_database(path, options, QUIET)  # nothing changed since: nothing runs
+    assert again.graph_pairs == 0 and colmap.journal_path(path).read_bytes() == journal
+    # A kill before the stage's last line: the next run runs it again over what is left.
+    colmap.journal_path(path).write_bytes(journal.rsplit(b"{", 1)[0])
+    assert not colmap.graph_is_current(path)
+    resumed = verify_database(path, options, QUIET)
+    assert resumed.graph_pairs > 0 and colmap.graph_is_current(path)
+    off = verify_database(path, replace(options, use_graph=False), QUIET)
+    assert off.graph_pairs == 0 and "view graph" not in off.summary()
 
 
 def test_cli_graph_flag_and_dry_run(verified, tiny_weights):

@@ -29,8 +29,10 @@ from .copies import backup_database, copy_database, fresh_copy
 from .database import ColmapDatabase, GeometryItem, ImagePair
 from .journal import (
     PairVerdict,
+    append_graph_done,
     append_journal,
     completed_pair_ids,
+    graph_is_current,
     journal_path,
     load_journal,
     reset_journal,
@@ -55,6 +57,7 @@ __all__ = [
     "ImagePair",
     "PairVerdict",
     "PairingOptions",
+    "append_graph_done",
     "append_journal",
     "backup_database",
     "cam2_from_cam1",
@@ -67,6 +70,7 @@ __all__ = [
     "copy_database",
     "exclusive_run",
     "fresh_copy",
+    "graph_is_current",
     "journal_path",
     "load_journal",
     "lock_path",

@@ -7,6 +7,10 @@ verified (a rejected pair has no geometry row, exactly like an unverified one). 
 one JSON line listing the batch's verdicts (pair id, raw match count, inliers written, 0 for a
 rejection) is appended and fsynced: ``append_journal(db.path, db.write_geometries(items))``.
 Resume skips ``completed_pair_ids``; ``reset_journal`` forgets everything (--overwrite).
+Once the view-graph stage has written its rejections (journaled like any verdict), a line
+``{"graph": true}`` records that it ran over every verdict before it: ``graph_is_current``
+tells a later run that nothing changed since, so it neither runs the stage again nor touches
+the file. A kill before that line leaves the stage due, and it runs again over what is left.
 
 - A kill between commit and journal append only loses the journal line: those pairs are
   verified again, which is harmless because writes replace rows.
@@ -85,7 +89,33 @@ def append_journal(db_path: str | os.PathLike[str], verdicts: Sequence[PairVerdi
     if not verdicts:
         return
     rows = [[verdict.pair_id, verdict.num_matches, verdict.num_inliers] for verdict in verdicts]
-    line = json.dumps({"pairs": rows}, separators=(",", ":")).encode() + b"\n"
+    _append_line(db_path, {"pairs": rows})
+
+
+def append_graph_done(db_path: str | os.PathLike[str]) -> None:
+    """Record that the view-graph stage ran over every verdict journaled so far."""
+    _append_line(db_path, {"graph": True})
+
+
+def graph_is_current(db_path: str | os.PathLike[str]) -> bool:
+    """Whether the last record of the journal is the view-graph stage's (see the module
+    docstring); False without a journal."""
+    path = journal_path(db_path)
+    if not path.exists():
+        return False
+    last = None
+    with path.open("rb") as file:
+        for line in file:
+            try:
+                last = json.loads(line)
+            except ValueError:
+                continue  # a torn line
+    return isinstance(last, dict) and last.get("graph") is True
+
+
+def _append_line(db_path: str | os.PathLike[str], record: dict) -> None:
+    """Append one JSON record as one line and fsync it."""
+    line = json.dumps(record, separators=(",", ":")).encode() + b"\n"
     with journal_path(db_path).open("a+b") as journal:  # writes always go to the end
         size = journal.seek(0, os.SEEK_END)
         if size:

@@ -227,7 +227,9 @@ def verify_database(
         device = resolve_device(run.device)
         model = load_model(options.weights, device)
         pair_ids, todo = pending_pair_ids(path, run.overwrite)
-        writes = bool(todo) or options.use_graph
+        # The stage runs after any new verdict, and after a run that ended before it did.
+        graph_due = options.use_graph and (bool(todo) or not colmap.graph_is_current(path))
+        writes = bool(todo) or graph_due
         with open_target(path, run, writes) as target:
             report = VerifyReport(
                 database=str(path if run.dry_run else target.path),
@@ -244,7 +246,7 @@ def verify_database(
             if writes:
                 with ColmapDatabase(target.path) as db:
                     run_batches(db, model, todo, options, run, device, report, on_pair)
-                    if options.use_graph:
+                    if graph_due:
                         check_view_graph(db, options, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
     return report
@@ -296,6 +298,7 @@ def check_view_graph(
     ]
     for chunk in batches(items, batch_size):
         write_journaled(db, chunk)
+    colmap.append_graph_done(db.path)
     report.graph_pairs = len(graph.pairs)
     report.graph_rejected = len(items) - len(recovered)
     report.graph_reverified = len(recovered)

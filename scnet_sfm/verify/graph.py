@@ -465,7 +465,8 @@ def _beliefs(
     prior = np.full(graph.num_edges, options.prior_right)
     if not len(triangles):
         return prior
-    ratio = _closure_likelihood_ratio(cycle_errors, options)
+    noise_deg = _cycle_noise_deg(cycle_errors, options)
+    ratio = _closure_likelihood_ratio(cycle_errors, noise_deg, options)
     log_prior = np.log(prior / (1 - prior))
     belief = prior
     others = ((1, 2), (0, 2), (0, 1))
@@ -488,12 +489,35 @@ _MEAN_FIELD_ROUNDS = 200
 _MAX_LIKELIHOOD_RATIO = 1e6
 
 
-def _closure_likelihood_ratio(cycle_errors: np.ndarray, options: GraphOptions) -> np.ndarray:
+def _cycle_noise_deg(cycle_errors: np.ndarray, options: GraphOptions) -> float:
+    """The Maxwell scale of the triangles of right pairs: ``cycle_noise_deg``, or more where
+    the triangles that close better than chance spread wider (rotations from guessed focal
+    lengths: a focal 2x off spreads a graph of right pairs over 12-77 degrees).
+
+    Under 45 degrees a random rotation falls 2.5 % of the time, so where a tenth of the
+    triangles or more fall there, they are mostly right ones, and their median is 1.54 x the
+    scale. Fewer say nothing: a graph of mostly wrong pairs (internet photos of several
+    landmarks) would widen the scale until its wrong triangles closed.
+    """
+    plausible = cycle_errors[cycle_errors < _PLAUSIBLE_CYCLE_ERROR_DEG]
+    if len(plausible) < _MIN_PLAUSIBLE_SHARE * len(cycle_errors) or not len(plausible):
+        return options.cycle_noise_deg
+    return max(options.cycle_noise_deg, float(np.median(plausible)) / _MAXWELL_MEDIAN)
+
+
+_PLAUSIBLE_CYCLE_ERROR_DEG = 45.0
+_MIN_PLAUSIBLE_SHARE = 0.1
+_MAXWELL_MEDIAN = 1.538  # median / scale of a Maxwell distribution
+
+
+def _closure_likelihood_ratio(
+    cycle_errors: np.ndarray, noise_deg: float, options: GraphOptions
+) -> np.ndarray:
     """(T,) density of each cycle error for a triangle of right pairs (a Maxwell distribution
-    of scale ``cycle_noise_deg``, mixed with ``cycle_outlier_share`` of random rotations) over
-    its density for a random rotation, (1 - cos t) / pi."""
+    of scale ``noise_deg``, mixed with ``cycle_outlier_share`` of random rotations) over its
+    density for a random rotation, (1 - cos t) / pi."""
     angle = np.radians(cycle_errors)
-    scale = np.radians(options.cycle_noise_deg)
+    scale = np.radians(noise_deg)
     # Maxwell over random, written so that t = 0 is finite: (1 - cos t) = t^2 sinc^2(t/2pi)/2.
     maxwell_over_random = (
         2

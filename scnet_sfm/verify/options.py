@@ -28,8 +28,8 @@ class VerifyOptions:
         max_chance_probability: a geometry whose inlier count random matches would reach with
             at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).
             1e-10 per model leaves about 1e-6 after RANSAC's 10,000 hypotheses.
-        use_graph: run the view-graph stage once every pair is decided (``--graph``). Off by
-            default until it keeps every true pair of the benchmarks (docs/verification.md).
+        use_graph: run the view-graph stage once every pair is decided (``--no-graph`` turns
+            it off): it rejects the pairs that the rest of the view graph contradicts.
         graph: the view-graph stage's options.
     """
 
@@ -39,7 +39,7 @@ class VerifyOptions:
     prune_threshold: float = -2.0
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
     max_chance_probability: float = 1e-10
-    use_graph: bool = False
+    use_graph: bool = True
     graph: GraphOptions = field(default_factory=GraphOptions)
 
     def __post_init__(self) -> None:
