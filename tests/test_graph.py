@@ -19,6 +19,7 @@ from scnet_sfm.two_view import estimate_geometry
 from scnet_sfm.verify.graph import (
     BRIDGE,
     CONSISTENT,
+    LOOSE,
     ROTATION,
     GraphOptions,
     GraphPair,
@@ -351,9 +352,11 @@ def test_calibration_makes_rotations_fit_to_judge(tmp_path: Path) -> None:
     assert not any(p.calibrated for p in stored) and all(p.calibrated for p in calibrated)
     assert before.max() > 10  # the guessed focal bends some rotations by tens of degrees
     assert after.max() < 2 and np.median(after) < np.median(before)
-    # Every pair is true: judged on the guessed rotations 10 of 45 are cut, calibrated none.
-    assert len(reject_inconsistent_pairs(stored).rejected_pair_ids) > 0
-    assert reject_inconsistent_pairs(calibrated).rejected_pair_ids == frozenset()
+    # Every pair is true: judged on the guessed rotations some are off the averaged ones by
+    # more than the threshold (kept as loose: their triangles confirm them); calibrated, none.
+    guessed = reject_inconsistent_pairs(stored)
+    assert guessed.counts().get(LOOSE, 0) > 0 and not guessed.rejected_pair_ids
+    assert reject_inconsistent_pairs(calibrated).counts() == {CONSISTENT: 45}
     # The user's database keeps its guess: only the scratch copy is calibrated.
     assert camera.params[0] == pytest.approx(1.2 * 1024) and not camera.has_prior_focal_length
     assert config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED

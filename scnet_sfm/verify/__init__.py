@@ -282,8 +282,8 @@ def check_view_graph(
     db: ColmapDatabase, options: VerifyOptions, batch_size: int, report, on_graph=None
 ) -> GraphDecision:
     """Reject the verified pairs the view graph contradicts, one journaled batch at a time; a
-    rejected pair whose matches hold a minority that agrees with the graph gets that geometry
-    instead (:func:`scnet_sfm.verify.graph.reverify_rejected`)."""
+    rejected or loose pair whose matches hold a minority that agrees with the graph gets that
+    geometry instead (:func:`scnet_sfm.verify.graph.reverify_rejected`)."""
     start = time.perf_counter()
     with quiet_colmap():
         graph = read_view_graph(db, db.verified_pair_ids(), options.graph)
@@ -294,13 +294,13 @@ def check_view_graph(
     items = [
         (*pycolmap.pair_id_to_image_pair(v.pair_id), recovered.get(v.pair_id))
         for v in decision.verdicts
-        if not v.kept
+        if not v.kept or v.pair_id in recovered
     ]
     for chunk in batches(items, batch_size):
         write_journaled(db, chunk)
     colmap.append_graph_done(db.path)
     report.graph_pairs = len(graph.pairs)
-    report.graph_rejected = len(items) - len(recovered)
+    report.graph_rejected = len(decision.rejected_pair_ids - recovered.keys())
     report.graph_reverified = len(recovered)
     report.graph_seconds = time.perf_counter() - start
     if on_graph is not None:

@@ -28,9 +28,12 @@ functions, used in this order:
      relative rotation is within a threshold of what the global rotations predict (the
      larger of ``max_rotation_error_deg`` and ``rotation_error_scale`` x the median error of
      the kept pairs: rotations of internet photos with guessed focal lengths are off by
-     several degrees, Strecha's by a fraction of one). Every pair is measured, so a true pair
-     that the beliefs doubted comes back. Averaging and filtering repeat until nothing
-     changes.
+     several degrees, Strecha's by a fraction of one). A pair that its triangles confirm
+     (``confirmed_belief``) is kept up to ``max_confirmed_rotation_error_deg`` (a wide
+     baseline with few inliers is 10-20 degrees off and still closes its triangles; a
+     doppelganger block that closes its own is off by far more) as ``loose``, and
+     re-verified like a rejected pair (below). Every pair is measured, so a true pair that
+     the beliefs doubted comes back. Averaging and filtering repeat until nothing changes.
   3. The beliefs may be wrong, so averaging also starts from all pairs, and the outcome that
      keeps more pair weight wins.
 
@@ -72,6 +75,7 @@ from ..two_view import GeometryOptions, estimate_geometry, explained_by_chance, 
 CONSISTENT = "consistent"  # kept: on a cycle of kept pairs and agrees with the rotations
 BRIDGE = "bridge"  # kept: on no cycle of kept pairs, so no rotation can contradict it
 UNJUDGED = "unjudged"  # kept: rotation averaging failed on its component
+LOOSE = "loose"  # kept: its triangles confirm it, but it is off the averaged rotations
 ROTATION = "rotation"  # rejected: disagrees with the averaged rotations
 UNSUPPORTED = "unsupported"  # rejected: its triangles contradict it, no kept cycle confirms it
 
@@ -96,6 +100,9 @@ class GraphOptions:
             this angle of the averaged global rotations (GLOMAP's default: 10), or within
             ``rotation_error_scale`` x the median error of the kept pairs where that is more.
         rotation_error_scale: see ``max_rotation_error_deg``.
+        confirmed_belief: a pair with at least this belief is confirmed by its triangles...
+        max_confirmed_rotation_error_deg: ...and kept up to this rotation error (a wide
+            baseline with few inliers: Strecha fountain-P11's 0-10, 19 inliers, 13 degrees).
         max_iterations: rounds of rotation averaging and filtering (GLOMAP runs 2).
         l1_iterations: L1 rounds of pycolmap's rotation averaging before its IRLS. GLOMAP's 5
             leave images where a wrong pair of the spanning tree that starts the averaging put
@@ -115,6 +122,8 @@ class GraphOptions:
     max_triangles_per_pair: int = 50
     max_rotation_error_deg: float = 10.0
     rotation_error_scale: float = 4.0
+    confirmed_belief: float = 0.99
+    max_confirmed_rotation_error_deg: float = 30.0
     max_iterations: int = 3
     l1_iterations: int = 20
     calibrate: bool = True
@@ -126,6 +135,7 @@ class GraphOptions:
             "cycle_noise_deg": self.cycle_noise_deg,
             "max_rotation_error_deg": self.max_rotation_error_deg,
             "rotation_error_scale": self.rotation_error_scale,
+            "max_confirmed_rotation_error_deg": self.max_confirmed_rotation_error_deg,
             "calibration_start": self.calibration_start,
         }
         for name, value in positive.items():
@@ -134,6 +144,7 @@ class GraphOptions:
         open_unit = {
             "cycle_outlier_share": self.cycle_outlier_share,
             "prior_right": self.prior_right,
+            "confirmed_belief": self.confirmed_belief,
         }
         for name, value in open_unit.items():
             if not 0 < value < 1:
@@ -307,7 +318,7 @@ def reject_inconsistent_pairs(
     triangles = _triangles(graph, options.max_triangles_per_pair)
     belief = _beliefs(graph, triangles, _cycle_errors(graph.rotations, triangles), options)
     doubted = belief < 0.5
-    result = _filter_by_averaging(graph, ~doubted, doubted, options)
+    result = _filter_by_averaging(graph, ~doubted, belief, options)
     if doubted.any():
         # Averaging also starts from all pairs, under the same threshold (a mostly wrong
         # start would measure a loose one), and the outcome that keeps more pair weight
@@ -315,7 +326,7 @@ def reject_inconsistent_pairs(
         # triangles can doubt enough true pairs around a doppelganger block for the block to
         # win an averaging that starts without them.
         everything = _filter_by_averaging(
-            graph, np.ones_like(doubted), doubted, options, result.threshold
+            graph, np.ones_like(doubted), belief, options, result.threshold
         )
         result = max((result, everything), key=lambda r: graph.weights[r.kept].sum())
     reasons = _reasons(graph, result)
@@ -352,7 +363,7 @@ class _Filtered:
 def _filter_by_averaging(
     graph: _Graph,
     start: np.ndarray,
-    doubted: np.ndarray,
+    belief: np.ndarray,
     options: GraphOptions,
     threshold: float | None = None,
 ) -> _Filtered:
@@ -362,19 +373,28 @@ def _filter_by_averaging(
 
     Args:
         start: (E,) pairs the first averaging uses.
-        doubted: (E,) pairs whose belief is below one half.
+        belief: (E,) each pair's belief (:func:`_beliefs`): below one half it is doubted; at
+            ``confirmed_belief`` or more its triangles confirm it, and it agrees up to
+            ``max_confirmed_rotation_error_deg``.
         threshold: the rotation error up to which a pair agrees; None measures it on the
             kept pairs of each round (:func:`_rotation_threshold`).
     """
     kept = start
     fixed = threshold
+    doubted = belief < 0.5
+    confirmed = belief >= options.confirmed_belief
     for _ in range(options.max_iterations):
         averaged, unjudged = _averaged_relative_rotations(graph, kept, options)
         with np.errstate(invalid="ignore"):
             errors = _angles_deg(np.swapaxes(graph.rotations, 1, 2) @ averaged)
         threshold = fixed or _rotation_threshold(errors[kept], options)
         unseen = (np.isnan(errors) & ~doubted) | (unjudged & kept)
-        agree = (errors <= threshold) | unseen
+        # A wide baseline with few inliers can be 10-15 degrees off and still close its
+        # triangles; a doppelganger block that closes its own is off by far more.
+        limit = np.where(
+            confirmed, max(threshold, options.max_confirmed_rotation_error_deg), threshold
+        )
+        agree = (errors <= limit) | unseen
         # Removing a bridge breaks no cycle, so one pass leaves no new bridges behind.
         updated = agree & ~(doubted & _bridges(graph, agree))
         if np.array_equal(updated, kept):
@@ -396,7 +416,7 @@ def _reasons(graph: _Graph, result: _Filtered) -> list[str]:
     """Reason of each pair's verdict (the module's CONSISTENT ... UNSUPPORTED)."""
     disagrees = result.errors > result.threshold
     rejected = np.where(disagrees, ROTATION, UNSUPPORTED)
-    judged = np.where(result.unjudged, UNJUDGED, CONSISTENT)
+    judged = np.where(result.unjudged, UNJUDGED, np.where(disagrees, LOOSE, CONSISTENT))
     kept = np.where(_bridges(graph, result.kept), BRIDGE, judged)
     return np.where(result.kept, kept, rejected).tolist()
 
@@ -837,7 +857,8 @@ def reverify_rejected(
     geometry: GeometryOptions,
     max_chance_probability: float,
 ) -> dict[int, pycolmap.TwoViewGeometry]:
-    """New geometries for rejected pairs whose matches hold a true minority.
+    """New geometries for rejected pairs whose matches hold a true minority, and for loose
+    pairs (kept, off the averaged rotations) whose matches give one closer to the graph.
 
     A pair the graph rejects may still overlap: its pairwise model (a doppelganger's, or a
     wrong model of a wide baseline) just outvoted the true one. For each rejected pair the
@@ -851,7 +872,8 @@ def reverify_rejected(
     """
     found = {}
     for verdict in decision.verdicts:
-        if verdict.kept or verdict.averaged_rotation is None:
+        revisable = not verdict.kept or verdict.reason == LOOSE
+        if not revisable or verdict.averaged_rotation is None:
             continue
         candidate = _minority_geometry(database, graph, verdict, geometry)
         if candidate is None:
@@ -866,7 +888,7 @@ def reverify_rejected(
         if chance or rotation is None:
             continue
         error = _angles_deg((rotation.T @ verdict.averaged_rotation)[None])[0]
-        if error <= decision.max_rotation_error_deg:
+        if error <= min(decision.max_rotation_error_deg, verdict.rotation_error_deg):
             found[verdict.pair_id] = candidate
     return found
 
