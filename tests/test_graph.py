@@ -187,8 +187,9 @@ def test_beliefs_report_triangles_and_errors() -> None:
     beliefs = {pair_id: v.belief for pair_id, v in verdicts.items()}
     wrong_id = pycolmap.image_pair_to_pair_id(1, 2)
     assert {v.num_triangles for v in verdicts.values()} == {3}
-    # Three failing triangles of trusted pairs: the prior odds (0.6 / 0.4) x 0.2^3.
-    assert beliefs[wrong_id] == pytest.approx(0.012, abs=0.001)
+    # Three failing triangles of trusted pairs, each about 0.2 / 0.7 times as likely for a
+    # right pair as for a wrong one, or less: the prior odds of 1.5 fall below 0.04.
+    assert beliefs[wrong_id] < 0.04
     assert min(b for pair_id, b in beliefs.items() if pair_id != wrong_id) > 0.99
     assert verdicts[wrong_id].reason == ROTATION
     for pair in graph.pairs:
@@ -353,9 +354,10 @@ def test_calibration_makes_rotations_fit_to_judge(tmp_path: Path) -> None:
     assert before.max() > 10  # the guessed focal bends some rotations by tens of degrees
     assert after.max() < 2 and np.median(after) < np.median(before)
     # Every pair is true: judged on the guessed rotations some are off the averaged ones by
-    # more than the threshold (kept as loose: their triangles confirm them); calibrated, none.
-    guessed = reject_inconsistent_pairs(stored)
-    assert guessed.counts().get(LOOSE, 0) > 0 and not guessed.rejected_pair_ids
+    # more than the threshold (cut, or kept as loose where their triangles confirm them);
+    # calibrated, none.
+    guessed = reject_inconsistent_pairs(stored).counts()
+    assert guessed.get(LOOSE, 0) + guessed.get(ROTATION, 0) > 0
     assert reject_inconsistent_pairs(calibrated).counts() == {CONSISTENT: 45}
     # The user's database keeps its guess: only the scratch copy is calibrated.
     assert camera.params[0] == pytest.approx(1.2 * 1024) and not camera.has_prior_focal_length

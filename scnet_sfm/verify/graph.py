@@ -92,6 +92,12 @@ class GraphOptions:
         cycle_outlier_share: share of triangles of right pairs that fail all the same (a
             rotation spoilt by a bad focal length or a near-degenerate pair). It bounds what
             one failing triangle can say against a pair.
+        correlated_wrong_share: share of the triangles with a wrong pair whose error is not a
+            random rotation but spread around the identity: wrong pairs from one photo to
+            neighbouring views of another place share their error, so their triangles close
+            to within tens of degrees (Photo Tourism: 17.7 degrees for two such pairs and the
+            true pair between their other ends).
+        correlated_wrong_spread_deg: the per-axis spread of those.
         prior_right: belief in a pair before its triangles are read: it passed the pairwise
             test. A pair whose belief ends below one half is doubted.
         max_triangles_per_pair: a pair votes with at most this many triangles (those through
@@ -118,6 +124,8 @@ class GraphOptions:
 
     cycle_noise_deg: float = 5.0
     cycle_outlier_share: float = 0.2
+    correlated_wrong_share: float = 0.3
+    correlated_wrong_spread_deg: float = 30.0
     prior_right: float = 0.6
     max_triangles_per_pair: int = 50
     max_rotation_error_deg: float = 10.0
@@ -133,6 +141,7 @@ class GraphOptions:
     def __post_init__(self) -> None:
         positive = {
             "cycle_noise_deg": self.cycle_noise_deg,
+            "correlated_wrong_spread_deg": self.correlated_wrong_spread_deg,
             "max_rotation_error_deg": self.max_rotation_error_deg,
             "rotation_error_scale": self.rotation_error_scale,
             "max_confirmed_rotation_error_deg": self.max_confirmed_rotation_error_deg,
@@ -143,6 +152,7 @@ class GraphOptions:
                 raise ConfigError(f"{name} must be > 0, got {value}")
         open_unit = {
             "cycle_outlier_share": self.cycle_outlier_share,
+            "correlated_wrong_share": self.correlated_wrong_share,
             "prior_right": self.prior_right,
             "confirmed_belief": self.confirmed_belief,
         }
@@ -505,8 +515,6 @@ def _beliefs(
 
 # Mean-field rounds at most; beliefs settle in a few dozen on the benchmark graphs.
 _MEAN_FIELD_ROUNDS = 200
-# A ratio cap: a cycle error of exactly 0 is not infinitely more likely than one of 0.1 degree.
-_MAX_LIKELIHOOD_RATIO = 1e6
 
 
 def _cycle_noise_deg(cycle_errors: np.ndarray, options: GraphOptions) -> float:
@@ -533,21 +541,33 @@ _MAXWELL_MEDIAN = 1.538  # median / scale of a Maxwell distribution
 def _closure_likelihood_ratio(
     cycle_errors: np.ndarray, noise_deg: float, options: GraphOptions
 ) -> np.ndarray:
-    """(T,) density of each cycle error for a triangle of right pairs (a Maxwell distribution
-    of scale ``noise_deg``, mixed with ``cycle_outlier_share`` of random rotations) over its
-    density for a random rotation, (1 - cos t) / pi."""
-    angle = np.radians(cycle_errors)
-    scale = np.radians(noise_deg)
-    # Maxwell over random, written so that t = 0 is finite: (1 - cos t) = t^2 sinc^2(t/2pi)/2.
-    maxwell_over_random = (
-        2
-        * np.sqrt(2 * np.pi)
-        * np.exp(-(angle**2) / (2 * scale**2))
-        / (scale**3 * np.sinc(angle / (2 * np.pi)) ** 2)
+    """(T,) density of each cycle error for a triangle of right pairs over its density for a
+    triangle with a wrong pair.
+
+    Right: a Maxwell distribution of scale ``noise_deg``, mixed with ``cycle_outlier_share``
+    of random rotations. Wrong: random rotations, (1 - cos t) / pi, mixed with
+    ``correlated_wrong_share`` of a Maxwell distribution of scale
+    ``correlated_wrong_spread_deg``.
+    """
+    angle = np.maximum(np.radians(cycle_errors), 1e-6)  # both densities vanish at 0
+    outlier, correlated = options.cycle_outlier_share, options.correlated_wrong_share
+    right = (1 - outlier) * _maxwell(angle, noise_deg) + outlier * _random_rotation_angle(angle)
+    wrong = (1 - correlated) * _random_rotation_angle(angle) + correlated * _maxwell(
+        angle, options.correlated_wrong_spread_deg
     )
-    outlier = options.cycle_outlier_share
-    ratio = (1 - outlier) * maxwell_over_random + outlier
-    return np.minimum(ratio, _MAX_LIKELIHOOD_RATIO)
+    return right / wrong
+
+
+def _maxwell(angle: np.ndarray, scale_deg: float) -> np.ndarray:
+    """Density of a rotation angle (radians) whose rotation vector is Gaussian, per axis
+    ``scale_deg``."""
+    scale = np.radians(scale_deg)
+    return np.sqrt(2 / np.pi) * angle**2 * np.exp(-(angle**2) / (2 * scale**2)) / scale**3
+
+
+def _random_rotation_angle(angle: np.ndarray) -> np.ndarray:
+    """Density of the angle (radians) of a uniformly random rotation."""
+    return (1 - np.cos(angle)) / np.pi
 
 
 def _bridges(graph: _Graph, mask: np.ndarray) -> np.ndarray:
