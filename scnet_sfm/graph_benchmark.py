@@ -42,7 +42,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import baselines, colmap
+from . import baselines, colmap, two_view
 from . import evaluate as ev
 from . import verify as verify_package
 from .errors import ConfigError, ScnetError
@@ -51,7 +51,9 @@ from .match import MatchingOptions
 from .reconstruct import MAPPERS, ReconstructOptions
 from .two_view import GeometryOptions
 from .verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
+from .verify import decide as decide_module
 from .verify import graph as graph_module
+from .verify import predict as predict_module
 from .verify.graph import GraphOptions
 
 KINDS = ("rendered", "phototourism", "strecha")
@@ -320,13 +322,21 @@ def _source_hash(module) -> str:
 # The graph stage as this process imported it: a result of a graph method made by other code
 # of the stage is stale (the stage is under development; a long run must not mix versions).
 GRAPH_SOURCE = "+".join(_source_hash(m) for m in (graph_module, verify_package))
+# Likewise the pairwise decision of the scnet methods (a cached pairwise result outlived a
+# change of how pairs are scored once).
+PAIRWISE_SOURCE = "+".join(
+    _source_hash(m) for m in (verify_package, decide_module, predict_module, two_view)
+)
 
 
 def cache_key(options: BenchOptions, method: str = "colmap") -> str:
     """What a cached result depends on apart from its scene, matching and method: the
-    weights, the RANSAC seed, and for the graph methods the stage's options and source."""
+    weights, the RANSAC seed, for scnet-sfm's methods the pairwise decision's source, and
+    for the graph methods the stage's options and source."""
     weights = options.weights.name if options.weights else "shipped"
     key = f"weights={weights} seed={options.geometry.random_seed}"
+    if method.startswith("scnet"):
+        key += f" pairwise={PAIRWISE_SOURCE}"
     if method.endswith("+graph"):
         key += f" graph={options.graph!r} source={GRAPH_SOURCE}"
     return key
