@@ -34,6 +34,7 @@ a re-run after a kill only does what is missing.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import re
 import shutil
@@ -42,7 +43,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import baselines, colmap, two_view
+from . import baselines, colmap
 from . import evaluate as ev
 from . import verify as verify_package
 from .errors import ConfigError, ScnetError
@@ -51,9 +52,7 @@ from .match import MatchingOptions
 from .reconstruct import MAPPERS, ReconstructOptions
 from .two_view import GeometryOptions
 from .verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
-from .verify import decide as decide_module
 from .verify import graph as graph_module
-from .verify import predict as predict_module
 from .verify.graph import GraphOptions
 
 KINDS = ("rendered", "phototourism", "strecha")
@@ -324,8 +323,11 @@ def _source_hash(module) -> str:
 GRAPH_SOURCE = "+".join(_source_hash(m) for m in (graph_module, verify_package))
 # Likewise the pairwise decision of the scnet methods (a cached pairwise result outlived a
 # change of how pairs are scored once).
+# (verify/__init__ exports functions named like its decide and predict modules, hence
+# import_module.)
 PAIRWISE_SOURCE = "+".join(
-    _source_hash(m) for m in (verify_package, decide_module, predict_module, two_view)
+    _source_hash(importlib.import_module(f"scnet_sfm.{name}"))
+    for name in ("verify", "verify.decide", "verify.predict", "two_view")
 )
 
 
