@@ -377,3 +377,30 @@ def test_pairs_read_from_a_database_carry_counts_and_confidences(tmp_path: Path)
     assert pairs[0].confidence == 0.5
     assert pairs[0].weight == pytest.approx(0.5 * np.sqrt(pairs[0].num_inliers))
     np.testing.assert_allclose(pairs[0].rotation, geometry.cam2_from_cam1.rotation.matrix())
+
+
+def test_wrong_pairs_that_share_their_error_are_cut() -> None:
+    """Photo Tourism's case: one photo of a landmark seen twice (images 6, 7) is matched to
+    every view of another (images 1-5), as mutual-nearest-neighbour matches of internet photos
+    are. Two of those wrong rotations (to the neighbouring views 1 and 2) share their error,
+    so their triangle with the true pair 1-2 closes to 20 degrees: against random rotations
+    alone that vouched for them. Every wrong pair must go, and the pair 6-7 stay."""
+    rng = np.random.default_rng(0)
+    graph = LabelledGraph([], {})
+    world_to_camera = [random_rotation(rng) for _ in range(5)]
+    world_to_camera[1] = about_z(3) @ world_to_camera[0]  # a neighbouring view
+    for a in range(5):
+        for b in range(a + 1, 5):
+            relative = perturbed(world_to_camera[b] @ world_to_camera[a].T, 1.0, rng)
+            graph.add(a + 1, b + 1, relative, "true", 400)
+    graph.add(6, 7, random_rotation(rng), "true", 150)
+    wrong = random_rotation(rng)  # cam6_from_cam1
+    graph.add(1, 6, wrong, "cross", 150)
+    # cam6_from_cam2 = wrong @ cam1_from_cam2, then 20 degrees off the cycle.
+    shared = Rotation.from_rotvec(np.radians(20) * np.array([0, 1.0, 0])).as_matrix()
+    graph.add(2, 6, shared @ wrong @ (world_to_camera[0] @ world_to_camera[1].T), "cross", 150)
+    for image_id in range(1, 6):
+        graph.add(image_id, 6, random_rotation(rng), "cross", 150)  # 1-6, 2-6 exist: skipped
+        graph.add(image_id, 7, random_rotation(rng), "cross", 150)
+    counts, _ = graph.outcome()
+    assert counts == {("true", True): 11, ("cross", False): 10}
