@@ -89,7 +89,15 @@ def run_method(method: str, database: Path, weights: str | None) -> dict:
         "seconds": time.perf_counter() - start,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "pairs": pairs,
+        # verify runs the view-graph stage by default; its share of the time (issue 13).
+        "graph_seconds": None if method == "colmap" else report.graph_seconds,
     }
+
+
+def graph_share(result: dict) -> str:
+    """The view-graph stage's seconds and share of the run, e.g. ``1.2 (3 %)``."""
+    seconds = result["graph_seconds"]
+    return f"{seconds:.1f} ({100 * seconds / result['seconds']:.0f} %)"
 
 
 def measure(method: str, source: Path, work: Path, weights: Path | None) -> dict:
@@ -131,32 +139,35 @@ def main(pairs: int, memory_pairs: str, out: Path, case: str | None) -> None:
         f"CPU, {torch.get_num_threads()} threads; {pairs} pairs of a synthetic scene "
         "(400 points, 30 % outlier matches)",
         "",
-        "| method | seconds | pairs/s | ratio to COLMAP | peak RSS MB |",
-        "|---|---|---|---|---|",
+        "| method | seconds | pairs/s | ratio to COLMAP | peak RSS MB | view-graph stage s |",
+        "|---|---|---|---|---|---|",
     ]
     colmap = measure("colmap", source, out, None)
     colmap_rate = pairs / colmap["seconds"]
     lines.append(
         f"| pycolmap geometric_verification | {colmap['seconds']:.1f} | "
-        f"{colmap_rate:.1f} | 1.00 | {colmap['peak_rss_mb']:.0f} |"
+        f"{colmap_rate:.1f} | 1.00 | {colmap['peak_rss_mb']:.0f} | - |"
     )
     for preset in ("small", "paper"):
         result = measure("scnet", source, out, preset_weights(preset, out))
         rate = result["pairs"] / result["seconds"]
         lines.append(
             f"| scnet-sfm verify ({preset}) | {result['seconds']:.1f} | {rate:.1f} | "
-            f"{rate / colmap_rate:.2f} | {result['peak_rss_mb']:.0f} |"
+            f"{rate / colmap_rate:.2f} | {result['peak_rss_mb']:.0f} | {graph_share(result)} |"
         )
         click.echo(lines[-1], err=True)
     lines += [
         "",
-        "| pairs in database | scnet-sfm verify (small) peak RSS MB | seconds |",
-        "|---|---|---|",
+        "| pairs in database | verify (small) peak RSS MB | seconds | view-graph stage s |",
+        "|---|---|---|---|",
     ]
     for size in (int(s) for s in memory_pairs.split(",")):
         database = make_database(out / f"raw-{size}.db", size, points=200)
         result = measure("scnet", database, out, preset_weights("small", out))
-        lines.append(f"| {size} | {result['peak_rss_mb']:.0f} | {result['seconds']:.0f} |")
+        lines.append(
+            f"| {size} | {result['peak_rss_mb']:.0f} | {result['seconds']:.0f} | "
+            f"{graph_share(result)} |"
+        )
         click.echo(lines[-1], err=True)
     table = "\n".join(lines)
     (out / "table.md").write_text(table + "\n")
