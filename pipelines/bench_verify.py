@@ -1,6 +1,7 @@
 """Benchmark `scnet-sfm verify` against pycolmap's geometric_verification on the same matches.
 
-    python pipelines/bench_verify.py [--pairs 1000] [--memory-pairs 1000,10000] [--out DIR]
+    python pipelines/bench_verify.py [--pairs 1000] [--memory-pairs 1000,10000] [--out DIR] \
+        [--database NAME=PATH ...]
 
 Makes raw-match databases with pycolmap's synthesizer (exhaustive pairs, 30 % outlier matches),
 then, on CPU, times the ``colmap`` baseline (pycolmap's geometric_verification with the
@@ -8,6 +9,9 @@ estimation options verify uses, ``scnet_sfm.baselines``) and verify_database on 
 same database, for the ``small`` and ``paper`` presets (the shipped weights for ``small`` when the
 package has them, else a randomly initialized model: the network's cost does not depend on its
 weights). Peak RSS is measured in a fresh subprocess per run, so it is that run's own.
+``--database NAME=PATH`` adds real raw-match databases (e.g. bench_graph's ratio and MNN
+databases of Strecha): pairs/s of COLMAP and of verify, and verify's start-up (interpreter and
+imports; the run's own time includes loading the weights).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import pycolmap
 import torch
 
 from scnet_sfm import baselines
-from scnet_sfm.colmap import fresh_copy
+from scnet_sfm.colmap import fresh_copy, open_read_only
 from scnet_sfm.model import SCNet, SCNetConfig
 from scnet_sfm.model.weights import default_weights_path, load_weights, save_weights
 from scnet_sfm.two_view import GeometryOptions
@@ -109,8 +113,37 @@ def measure(method: str, source: Path, work: Path, weights: Path | None) -> dict
         "--case",
         json.dumps([method, str(target), weights and str(weights)]),
     ]
+    start = time.perf_counter()
     result = subprocess.run(args, capture_output=True, text=True, check=True)
-    return json.loads(result.stdout.strip().splitlines()[-1])
+    measured = json.loads(result.stdout.strip().splitlines()[-1])
+    # What the run's own timer misses: interpreter start-up and imports.
+    measured["startup_seconds"] = time.perf_counter() - start - measured["seconds"]
+    return measured
+
+
+def real_match_rows(databases: tuple[str, ...], work: Path, weights: Path) -> list[str]:
+    """A table row per ``NAME=PATH`` raw-match database: COLMAP's and verify's pairs/s."""
+    lines = [
+        "| database | pairs | COLMAP pairs/s | verify (small) pairs/s | ratio to COLMAP | "
+        "verify start-up s | view-graph stage s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for entry in databases:
+        name, _, path = entry.partition("=")
+        source = work / f"real-{name}.db"
+        fresh_copy(Path(path), source)
+        with open_read_only(source) as reader:
+            pairs = len(reader.num_matches())
+        colmap = measure("colmap", source, work, None)
+        scnet = measure("scnet", source, work, weights)
+        colmap_rate, scnet_rate = pairs / colmap["seconds"], pairs / scnet["seconds"]
+        lines.append(
+            f"| {name} | {pairs} | {colmap_rate:.1f} | {scnet_rate:.1f} | "
+            f"{scnet_rate / colmap_rate:.2f} | {scnet['startup_seconds']:.1f} | "
+            f"{graph_share(scnet)} |"
+        )
+        click.echo(lines[-1], err=True)
+    return lines
 
 
 @click.command()
@@ -127,8 +160,17 @@ def measure(method: str, source: Path, work: Path, weights: Path | None) -> dict
     default=Path("outputs/bench_verify"),
     show_default=True,
 )
+@click.option(
+    "--database",
+    "databases",
+    multiple=True,
+    metavar="NAME=PATH",
+    help="a raw-match database of real images to time as well (repeatable)",
+)
 @click.option("--case", hidden=True)
-def main(pairs: int, memory_pairs: str, out: Path, case: str | None) -> None:
+def main(
+    pairs: int, memory_pairs: str, out: Path, databases: tuple[str, ...], case: str | None
+) -> None:
     if case:
         method, database, weights = json.loads(case)
         print(json.dumps(run_method(method, Path(database), weights)))
@@ -169,6 +211,8 @@ def main(pairs: int, memory_pairs: str, out: Path, case: str | None) -> None:
             f"{graph_share(result)} |"
         )
         click.echo(lines[-1], err=True)
+    if databases:
+        lines += ["", *real_match_rows(databases, out, preset_weights("small", out))]
     table = "\n".join(lines)
     (out / "table.md").write_text(table + "\n")
     click.echo(table)
