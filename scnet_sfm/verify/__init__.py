@@ -253,24 +253,41 @@ def verify_database(
 
 
 def run_batches(db, model, todo, options, run, device, report, on_pair) -> None:
-    """Verify the pairs ``todo``, one transaction (and journal line) per batch."""
+    """Verify the pairs ``todo``, one transaction (and journal line) per batch.
+
+    The network scores batch k + 1 while the thread pool estimates batch k: on a CPU the two
+    take comparable time (mutual-nearest-neighbour matches: 40 % network, 60 % estimation),
+    and each pair's result is the same as without the overlap.
+    """
     reader = PairReader(db)
     threads = run.num_threads or os.cpu_count() or 1
     with progress_bar(len(todo), run.progress) as progress, ThreadPoolExecutor(threads) as pool:
+        pending = None
         for chunk_ids in batches(todo, run.batch_size):
             chunk = list(db.iter_pairs(chunk_ids))
-            results = verify_chunk(model, reader, chunk, options, device, on_pair, pool)
-            # A dry run writes too, into its scratch copy, so the graph stage sees its pairs.
-            write_journaled(db, [(p.image_id1, p.image_id2, g) for p, g, _ in results])
-            for pair, geometry, scored in results:
-                report.matches += len(pair.matches)
-                report.pairs_unscored += not scored
-                if geometry is None:
-                    report.pairs_rejected += 1
-                else:
-                    report.pairs_verified += 1
-                    report.inliers += len(geometry.inlier_matches)
-            progress.update(len(chunk_ids))
+            scored = score_chunk(model, reader, chunk, device)
+            submitted = submit_chunk(pool, reader, chunk, scored, options)
+            if pending is not None:
+                finish_chunk(db, pending, report, on_pair, progress)
+            pending = submitted
+        if pending is not None:
+            finish_chunk(db, pending, report, on_pair, progress)
+
+
+def finish_chunk(db, submitted, report, on_pair, progress) -> None:
+    """Wait for one batch's decisions, write them (one journaled transaction) and count them."""
+    results = collect_chunk(submitted, on_pair)
+    # A dry run writes too, into its scratch copy, so the graph stage sees its pairs.
+    write_journaled(db, [(p.image_id1, p.image_id2, g) for p, g, _ in results])
+    for pair, geometry, scored in results:
+        report.matches += len(pair.matches)
+        report.pairs_unscored += not scored
+        if geometry is None:
+            report.pairs_rejected += 1
+        else:
+            report.pairs_verified += 1
+            report.inliers += len(geometry.inlier_matches)
+    progress.update(len(results))
 
 
 def write_journaled(db: ColmapDatabase, items: list) -> None:
@@ -336,26 +353,34 @@ def verify_view_graph(
     return report
 
 
-def verify_chunk(model, reader, chunk, options, device, on_pair, executor: ThreadPoolExecutor):
-    """Score one batch of pairs and decide each; returns [(ImagePair, geometry or None,
-    whether the network scored it)].
+def score_chunk(model, reader, chunk, device) -> tuple[list, list]:
+    """(inputs, logits) of the batch's pairs that have enough matches to score."""
+    inputs = [reader.read(p) for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
+    return inputs, (predict_logits(model, inputs, device) if inputs else [])
+
+
+def submit_chunk(executor: ThreadPoolExecutor, reader, chunk, scored, options):
+    """Start deciding one scored batch in the pool; returns what :func:`collect_chunk` needs.
 
     Pairs are decided in parallel threads (pycolmap's estimator releases the GIL, and each
-    estimation is seeded, so results do not depend on the thread count); ``on_pair`` runs in
-    this thread, in pair order. A pair too small to score counts as scored: it is rejected.
+    estimation is seeded, so results do not depend on the thread count or on the overlap).
     """
-    scorable = [p for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
-    inputs = [reader.read(p) for p in scorable]
-    logits = predict_logits(model, inputs, device) if inputs else []
-    geometries = list(
-        executor.map(
-            lambda item, pair_logits: decide(reader, item, pair_logits, options),
-            inputs,
-            logits,
-        )
-    )
+    inputs, logits = scored
+    futures = [
+        executor.submit(decide, reader, item, pair_logits, options)
+        for item, pair_logits in zip(inputs, logits, strict=True)
+    ]
+    return chunk, inputs, logits, futures
+
+
+def collect_chunk(submitted, on_pair) -> list:
+    """[(ImagePair, geometry or None, whether the network scored it)] of one submitted batch;
+    ``on_pair`` runs in this thread, in pair order. A pair too small to score counts as
+    scored: it is rejected."""
+    chunk, inputs, logits, futures = submitted
     decided = {}
-    for item, pair_logits, geometry in zip(inputs, logits, geometries, strict=True):
+    for item, pair_logits, future in zip(inputs, logits, futures, strict=True):
+        geometry = future.result()
         decided[item.pair.pair_id] = geometry, has_scores(pair_logits)
         if on_pair is not None:
             on_pair(item, pair_logits, geometry)
