@@ -397,7 +397,7 @@ def _filter_by_averaging(
         averaged, unjudged = _averaged_relative_rotations(graph, kept, options)
         with np.errstate(invalid="ignore"):
             errors = _angles_deg(np.swapaxes(graph.rotations, 1, 2) @ averaged)
-        threshold = fixed or _rotation_threshold(errors[kept], options)
+        threshold = _rotation_threshold(errors[kept], options) if fixed is None else fixed
         unseen = (np.isnan(errors) & ~doubted) | (unjudged & kept)
         # A wide baseline with few inliers can be 10-15 degrees off and still close its
         # triangles; a doppelganger block that closes its own is off by far more.
@@ -747,9 +747,10 @@ def read_view_graph(
     # from the truth, and then the database's guess gives the better rotations: the cameras
     # whose triangles close better win. True triangles close near 0 and random ones near
     # 120 degrees, so a low quantile measures the true ones while a quarter of them are true.
+    # Both hold the same pairs with the same inlier counts, so they share their triangles.
+    triangles = _triangles(_Graph.from_pairs(guessed.pairs), options.max_triangles_per_pair)
     guessed_error, calibrated_error = (
-        _closure_error(graph.pairs, options.max_triangles_per_pair)
-        for graph in (guessed, calibrated)
+        _closure_error(g.pairs, triangles) for g in (guessed, calibrated)
     )
     return guessed if guessed_error < calibrated_error else calibrated
 
@@ -777,14 +778,13 @@ def _graph_pairs(
     return pairs
 
 
-def _closure_error(pairs: Sequence[GraphPair], max_triangles_per_pair: int) -> float:
-    """The 25th percentile of the pairs' triangle cycle errors in degrees; NaN without one (a
-    NaN never wins the comparison in :func:`read_view_graph`)."""
-    graph = _Graph.from_pairs(pairs)
-    triangles = _triangles(graph, max_triangles_per_pair)
+def _closure_error(pairs: Sequence[GraphPair], triangles: np.ndarray) -> float:
+    """The 25th percentile of the cycle errors in degrees of ``triangles`` (edge indices into
+    ``pairs``); NaN without one (a NaN never wins the comparison in :func:`read_view_graph`)."""
     if not len(triangles):
         return float("nan")
-    return float(np.percentile(_cycle_errors(graph.rotations, triangles), 25))
+    rotations = np.array([pair.rotation for pair in pairs])
+    return float(np.percentile(_cycle_errors(rotations, triangles), 25))
 
 
 def _stored_geometries(
