@@ -236,18 +236,36 @@ def model_info(preset: str, weights: str | None) -> None:
 @click.option(
     "--rerun-pairs", default=100, show_default=True, help="most pairs logged (a fixed sample)"
 )
+@click.option(
+    "--shard",
+    metavar="I/N",
+    help="verify only shard I of N into shard files, leave the database as it is (--merge commits)",
+)
+@click.option("--merge", is_flag=True, help="commit the shard files, then run the view-graph stage")
+@click.option(
+    "--shard-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="shard files' folder (default: DATABASE.scnet-sfm-shards)",
+)
 @user_errors
 @resumable
 def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs, **flags) -> None:
     """Verify the raw matches of a COLMAP DATABASE with SC-Net; write two-view geometries.
 
     The rule's options and their defaults: `scnet-sfm config verify [PRESET]`.
+
+    Several processes: `torchrun --nproc-per-node N -m scnet_sfm.cli verify DATABASE` (each
+    rank verifies a shard, rank 0 commits them and reports; rerun records rank 0's pairs), or
+    `--shard I/N` jobs on a scheduler, then `--merge` with the same settings.
     """
     from .config import load_options
-    from .verify import VerifyOptions, VerifyRun, verify_database
+    from .verify import Shard, VerifyOptions, VerifyRun, merge_shards, verify_database
+    from .verify.distributed import current_ranks
     from .viz import pair_logger, recording
 
-    as_json = flags.pop("as_json")
+    as_json, merge, shard = flags.pop("as_json"), flags.pop("merge"), flags.pop("shard")
+    if merge and shard:
+        raise click.UsageError("--merge commits the shards that --shard jobs wrote: give one")
     run = VerifyRun(
         **given(device=flags.pop("device"), batch_size=flags.pop("batch_size")),
         **given(num_threads=flags.pop("num_threads"), output=flags.pop("output")),
@@ -255,16 +273,25 @@ def verify(database: Path, config, overrides, images, rerun, spawn, rerun_pairs,
         dry_run=flags.pop("dry_run"),
         backup=not flags.pop("no_backup"),
         progress=not flags.pop("quiet") and not as_json,
+        shard=Shard.parse(shard) if shard else None,
+        shard_dir=flags.pop("shard_dir"),
     )
     values = pop_key_flags(flags, VERIFY_FLAGS)
     options = load_options(VerifyOptions, "verify", config, overrides, values)
+    writer = current_ranks().is_writer
     with (
-        recording(rerun, spawn=spawn, name="scnet-sfm verify") as opened,
+        recording(
+            rerun if writer else None, spawn=spawn and writer, name="scnet-sfm verify"
+        ) as opened,
         pair_logger(opened, database, images, max_pairs=rerun_pairs) as on_pair,
     ):
         on_graph = on_pair.graph if on_pair is not None else None
-        report = verify_database(database, options, run, on_pair=on_pair, on_graph=on_graph)
-    click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
+        if merge:
+            report = merge_shards(database, options, run, on_graph=on_graph)
+        else:
+            report = verify_database(database, options, run, on_pair=on_pair, on_graph=on_graph)
+    if writer:  # under torchrun, rank 0 reports for the whole job
+        click.echo(json.dumps(report.to_dict(), indent=2) if as_json else report.summary())
 
 
 @main.command()

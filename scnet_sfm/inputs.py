@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from .colmap import ColmapDatabase, ImagePair
+from .colmap import ColmapDatabase, DatabaseReader, ImagePair
 from .two_view import normalize_keypoints
 
 MIN_CORRESPONDENCES = 8  # the 8-point minimum: fewer matches cannot define a geometry
@@ -31,22 +31,25 @@ class PairInput:
 
 
 class PairReader:
-    """Reads pairs as model inputs: matched keypoints normalized through their cameras."""
+    """Reads pairs as model inputs: matched keypoints normalized through their cameras.
 
-    def __init__(self, db: ColmapDatabase, cache_size: int = 64):
+    ``db`` is a ``ColmapDatabase`` (the writing run) or a read-only ``DatabaseReader`` (a
+    process that only computes results, such as a torchrun rank).
+    """
+
+    def __init__(self, db: ColmapDatabase | DatabaseReader, cache_size: int = 64):
         self.db = db
-        # Pairs share images: normalize each image's keypoints once while it is in use.
-        self._normalized = functools.lru_cache(maxsize=cache_size)(self._normalize)
+        # Pairs share images: read and normalize each image's keypoints once while in use.
+        self.keypoints = functools.lru_cache(maxsize=cache_size)(self._read_keypoints)
 
     def camera(self, image_id: int) -> pycolmap.Camera:
         return self.db.camera_of(image_id)
 
-    def keypoints(self, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+    def _read_keypoints(self, image_id: int) -> tuple[np.ndarray, np.ndarray]:
         """(pixel [K, 2], normalized [K, 2]) keypoints of one image."""
-        return self.db.keypoints(image_id), self._normalized(image_id)
-
-    def _normalize(self, image_id: int) -> np.ndarray:
-        return normalize_keypoints(self.camera(image_id), self.db.keypoints(image_id))
+        pixels = self.db.keypoints(image_id)
+        pixels.setflags(write=False)  # shared through the cache
+        return pixels, normalize_keypoints(self.camera(image_id), pixels)
 
     def read(self, pair: ImagePair) -> PairInput:
         pixels1, normalized1 = self.keypoints(pair.image_id1)

@@ -5,13 +5,14 @@ from __future__ import annotations
 import contextlib
 import os
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from ..errors import DatabaseError
+from .database import ImagePair
 from .validate import check_colmap_schema, check_is_sqlite_file, read_only_connection
 
 
@@ -43,6 +44,7 @@ class DatabaseReader:
     def __init__(self, connection: sqlite3.Connection, path: Path) -> None:
         self.path = path
         self._connection = connection
+        self._camera_of: dict[int, pycolmap.Camera] | None = None
 
     def cameras(self) -> dict[int, pycolmap.Camera]:
         """All cameras by camera id."""
@@ -65,6 +67,24 @@ class DatabaseReader:
         """(name, camera_id) by image id."""
         rows = self._connection.execute("SELECT image_id, name, camera_id FROM images")
         return {image_id: (name, camera_id) for image_id, name, camera_id in rows}
+
+    def camera_of(self, image_id: int) -> pycolmap.Camera:
+        """The camera of an image (``ColmapDatabase.camera_of``)."""
+        if self._camera_of is None:  # read once: a run asks for every pair's two cameras
+            cameras = self.cameras()
+            self._camera_of = {i: cameras[c] for i, (_, c) in self.images().items()}
+        camera = self._camera_of.get(image_id)
+        if camera is None:
+            raise DatabaseError(f"{self.path} has no image with id {image_id}")
+        return camera
+
+    def iter_pairs(self, pair_ids: Iterable[int]) -> Iterator[ImagePair]:
+        """Read pairs one at a time (``ColmapDatabase.iter_pairs``)."""
+        query = "SELECT rows, data FROM matches WHERE pair_id = ?"
+        for pair_id in pair_ids:
+            rows, data = self._connection.execute(query, (pair_id,)).fetchone() or (0, b"")
+            image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+            yield ImagePair(pair_id, image_id1, image_id2, _uint32_pairs(data, rows))
 
     def keypoints(self, image_id: int) -> np.ndarray:
         """(K, 2) float64 keypoint positions in pixels (COLMAP convention, as in

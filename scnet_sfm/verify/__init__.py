@@ -26,15 +26,23 @@ Once every pair is decided (after a resumed run too), the view-graph stage
 (:mod:`scnet_sfm.verify.graph`) looks at the verified pairs together and rejects those whose
 relative rotation the rest of the graph contradicts: repeated facades and other doppelgangers
 that every pairwise test accepts. Its removals are written and journaled like any rejection.
+
+Past one process (:mod:`scnet_sfm.verify.shards`): under ``torchrun`` every rank verifies its
+own shard of the pairs into a shard file, reading the database read-only, and rank 0 commits
+them all once every rank is done; ``VerifyRun.shard`` (``--shard i/n``) does one shard for a
+scheduler's job, and ``merge_shards`` (``--merge``) commits shard files written elsewhere. The
+pairs are decided by the same code in every case (``run_batches``); only where a batch's
+verdicts go differs.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -45,9 +53,10 @@ import pycolmap
 from .. import colmap
 from ..colmap import ColmapDatabase
 from ..device import resolve_device
-from ..errors import DatabaseError
+from ..errors import ConfigError, DatabaseError
 from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches
 from ..stages import quiet_colmap
+from . import distributed
 from .decide import decide, has_scores
 from .graph import (
     GraphDecision,
@@ -58,6 +67,17 @@ from .graph import (
 )
 from .options import MODES, VerifyOptions, VerifyRun
 from .predict import load_model, predict_logits
+from .shards import (
+    DecidedPair,
+    Shard,
+    ShardWriter,
+    batch_files,
+    default_shard_dir,
+    finished_pair_ids,
+    iter_batches,
+    remove_shard_dir,
+    settings_of,
+)
 
 PairCallback = Callable[[PairInput, np.ndarray, "pycolmap.TwoViewGeometry | None"], None]
 GraphCallback = Callable[[GraphDecision], None]
@@ -66,9 +86,11 @@ __all__ = [
     "MODES",
     "GraphCallback",
     "PairCallback",
+    "Shard",
     "VerifyOptions",
     "VerifyReport",
     "VerifyRun",
+    "merge_shards",
     "verify_database",
     "verify_view_graph",
 ]
@@ -96,6 +118,9 @@ class VerifyReport:
     graph_rejected: int = 0
     graph_reverified: int = 0
     graph_seconds: float = 0.0
+    shard: str | None = None
+    pairs_pending: int = 0
+    shard_stale: int = 0
 
     @property
     def pairs_per_second(self) -> float:
@@ -128,6 +153,23 @@ class VerifyReport:
                 f"; backup {self.backup} "
                 f"({'made now' if self.backup_made else 'of the original, kept from before'})"
                 if self.backup
+                else ""
+            )
+            + (
+                f"; shard {self.shard}: verdicts kept in shard files until a merge"
+                if self.shard
+                else ""
+            )
+            + (
+                f"; {counted(self.shard_stale, 'shard verdict')} dropped: the raw matches "
+                "changed since"
+                if self.shard_stale
+                else ""
+            )
+            + (
+                f"; {counted(self.pairs_pending, 'pair')} without a verdict yet (run their "
+                "shards, then merge again; the view-graph stage waits for them)"
+                if self.pairs_pending
                 else ""
             )
             + (" (dry run: nothing written)" if self.dry_run else "")
@@ -200,6 +242,12 @@ def pending_pair_ids(path: Path, overwrite: bool) -> tuple[list[int], list[int]]
     return pair_ids, [pair_id for pair_id in pair_ids if pair_id not in done]
 
 
+def check_inputs(path: Path) -> None:
+    """What every pair's scoring relies on: finite keypoints and in-range matches."""
+    colmap.check_keypoints(path)
+    colmap.check_matches(path)
+
+
 def verify_database(
     path: str | Path,
     options: VerifyOptions | None = None,
@@ -210,20 +258,27 @@ def verify_database(
     """Verify every matched pair of a COLMAP database with SC-Net. See the module docstring.
 
     ``options`` decide the pairs; ``run`` says how this run goes (device, batches, backup,
-    dry run, output copy, progress).
+    dry run, output copy, progress, shard).
 
-    ``on_pair(item, logits, geometry)`` is called for each scored pair and
+    ``on_pair(item, logits, geometry)`` is called for each pair this process scores and
     ``on_graph(decision)`` once with the view-graph stage's decision (e.g. to log them to
     rerun). Input a user must fix raises DatabaseError / WeightsError before anything is
-    written, and leaves the database byte-identical.
+    written, and leaves the database byte-identical. Under torchrun every rank returns a
+    report: rank 0's covers the whole job, the others' their own shard.
     """
     options = options or VerifyOptions()
     run = run or VerifyRun()
     path = Path(path)
+    ranks = distributed.current_ranks()
+    if run.shard is not None or ranks.world_size > 1:
+        check_splittable(run, ranks)
+    if run.shard is not None:
+        return verify_shard(path, options, run, on_pair)
+    if ranks.world_size > 1:
+        return verify_on_ranks(path, options, run, ranks, on_pair, on_graph)
     start = time.perf_counter()
     with start_run(path, run):
-        colmap.check_keypoints(path)
-        colmap.check_matches(path)
+        check_inputs(path)
         device = resolve_device(run.device)
         model = load_model(options.weights, device)
         pair_ids, todo = pending_pair_ids(path, run.overwrite)
@@ -231,63 +286,208 @@ def verify_database(
         graph_due = options.use_graph and (bool(todo) or not colmap.graph_is_current(path))
         writes = bool(todo) or graph_due
         with open_target(path, run, writes) as target:
-            report = VerifyReport(
-                database=str(path if run.dry_run else target.path),
-                pairs_total=len(pair_ids),
-                pairs_skipped=len(pair_ids) - len(todo),
-                dry_run=run.dry_run,
-                backup=target.backup and str(target.backup),
-                backup_made=target.backup_made,
-                mode=options.mode,
-                device=str(device),
-            )
+            report = target_report(path, target, run, options)
+            report.pairs_total, report.pairs_skipped = len(pair_ids), len(pair_ids) - len(todo)
+            report.device = str(device)
             if run.overwrite and not run.dry_run:
                 colmap.reset_journal(target.path)
             if writes:
                 with ColmapDatabase(target.path) as db:
-                    run_batches(db, model, todo, options, run, device, report, on_pair)
+
+                    def write(decided: list[DecidedPair]) -> None:
+                        # A dry run writes too, into its scratch copy, so the graph stage sees
+                        # its pairs.
+                        write_journaled(db, [d.item for d in decided])
+
+                    run_batches(db, model, todo, options, run, device, report, on_pair, write)
                     if graph_due:
                         check_view_graph(db, options, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
     return report
 
 
-def run_batches(db, model, todo, options, run, device, report, on_pair) -> None:
-    """Verify the pairs ``todo``, one transaction (and journal line) per batch.
+def target_report(path: Path, target: Target, run: VerifyRun, options) -> VerifyReport:
+    """A report of a run that writes into ``target``."""
+    return VerifyReport(
+        database=str(path if run.dry_run else target.path),
+        dry_run=run.dry_run,
+        backup=target.backup and str(target.backup),
+        backup_made=target.backup_made,
+        mode=options.mode,
+    )
+
+
+def check_splittable(run: VerifyRun, ranks: distributed.Ranks) -> None:
+    """ConfigError for the run settings a split run cannot honour."""
+    if run.dry_run:
+        raise ConfigError("a dry run cannot be split: run it without torchrun or --shard")
+    if run.shard is not None and ranks.world_size > 1:
+        raise ConfigError("under torchrun the ranks are the shards: leave out --shard")
+    if run.shard is not None and run.output is not None:
+        raise ConfigError("--shard writes shard files only; give --output to --merge")
+
+
+def shard_dir_of(path: Path, run: VerifyRun) -> Path:
+    return run.shard_dir or default_shard_dir(path)
+
+
+def verify_shard(
+    path: Path, options: VerifyOptions, run: VerifyRun, on_pair: PairCallback | None = None
+) -> VerifyReport:
+    """Verify the pairs of ``run.shard`` into its shard folder; the database is only read.
+    The shard's earlier batch files are kept (``--overwrite`` starts the shard over)."""
+    colmap.check_database(path, writable=False)
+    check_inputs(path)
+    device = resolve_device(run.device)
+    model = load_model(options.weights, device)
+    return compute_shard(path, options, run, run.shard, model, on_pair)
+
+
+def compute_shard(path, options, run, shard: Shard, model, on_pair=None) -> VerifyReport:
+    """Decide the pairs of ``shard`` that have no verdict yet (neither journaled in the
+    database nor in a shard file) and write them into the shard's folder."""
+    start = time.perf_counter()
+    shard_dir = shard_dir_of(path, run)
+    folder = shard_dir / shard.name
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    settings = settings_of(options)
+    device = next(model.parameters()).device
+    with colmap.exclusive_run(folder):
+        if run.overwrite:
+            shutil.rmtree(folder, ignore_errors=True)
+        _, todo = pending_pair_ids(path, run.overwrite)
+        finished = {} if run.overwrite else finished_pair_ids(shard_dir, settings)
+        with colmap.open_read_only(path) as reader:
+            num_matches = reader.num_matches()
+            mine = [p for p in todo if shard.owns(p) and finished.get(p) != num_matches.get(p)]
+            report = VerifyReport(
+                str(path), pairs_total=len(mine), mode=options.mode, device=str(device)
+            )
+            report.shard = shard.name
+            writer = ShardWriter(folder, settings, len(mine))
+            run_batches(reader, model, mine, options, run, device, report, on_pair, writer.write)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def verify_on_ranks(path, options, run, ranks, on_pair, on_graph) -> VerifyReport:
+    """One rank of a torchrun job: verify this rank's shard; rank 0, which holds the run lock
+    throughout, then commits every shard and runs the view-graph stage."""
+    start = time.perf_counter()
+    shard = Shard(ranks.rank, ranks.world_size)
+    cores = max(1, (os.cpu_count() or 1) // ranks.local_world_size)
+    rank_run = replace(run, num_threads=run.num_threads or cores, overwrite=False)
+    with distributed.process_group(ranks), contextlib.ExitStack() as lock:
+
+        def prepare():
+            if ranks.is_writer:
+                lock.enter_context(start_run(path, run))
+                check_inputs(path)
+                if run.overwrite:
+                    colmap.reset_journal(path)
+                    shutil.rmtree(shard_dir_of(path, run), ignore_errors=True)
+            return load_model(options.weights, resolve_device(run.device, ranks.local_rank))
+
+        model = distributed.all_succeed(prepare, ranks)
+        report = compute_shard(path, options, rank_run, shard, model, on_pair)
+        distributed.barrier()
+        if ranks.is_writer:
+            report = commit_shards(path, options, replace(run, overwrite=False), on_graph)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def merge_shards(
+    path: str | Path,
+    options: VerifyOptions | None = None,
+    run: VerifyRun | None = None,
+    on_graph: GraphCallback | None = None,
+) -> VerifyReport:
+    """Commit the shard files of ``path`` (``--merge``), then run the view-graph stage once
+    no pair lacks a verdict. ``options`` must be the shards' (DatabaseError otherwise)."""
+    options = options or VerifyOptions()
+    run = run or VerifyRun()
+    path = Path(path)
+    start = time.perf_counter()
+    with start_run(path, run):
+        report = commit_shards(path, options, run, on_graph)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def commit_shards(path: Path, options, run: VerifyRun, on_graph=None) -> VerifyReport:
+    """The writer: every batch file in one journaled transaction each, skipping pairs already
+    done and dropping verdicts whose raw matches changed since; files committed into the
+    input are deleted."""
+    shard_dir = shard_dir_of(path, run)
+    settings = settings_of(options)
+    files = batch_files(shard_dir)
+    graph_due = options.use_graph and (bool(files) or not colmap.graph_is_current(path))
+    with open_target(path, run, writes=bool(files) or graph_due) as target:
+        report = target_report(path, target, run, options)
+        if run.overwrite and not run.dry_run:
+            colmap.reset_journal(target.path)
+        with ColmapDatabase(target.path) as db:
+            done, counts = db.completed_pair_ids(), db.num_matches()
+            report.pairs_total, report.pairs_skipped = len(counts), len(done)
+            for batch_file, decided in iter_batches(shard_dir, settings):
+                fresh = [d for d in decided if counts.get(d.pair_id) == d.num_matches]
+                report.shard_stale += len(decided) - len(fresh)
+                fresh = [d for d in fresh if d.pair_id not in done]
+                write_journaled(db, [d.item for d in fresh])
+                count_decided(report, fresh)
+                done.update(d.pair_id for d in fresh)
+                if target.path == path:
+                    batch_file.unlink()
+            report.pairs_pending = len(counts.keys() - done)
+            if graph_due and not report.pairs_pending:
+                check_view_graph(db, options, run.batch_size, report, on_graph)
+    if target.path == path:
+        remove_shard_dir(shard_dir)
+    return report
+
+
+def run_batches(source, model, todo, options, run, device, report, on_pair, write) -> None:
+    """Decide the pairs ``todo`` of ``source`` (a ``ColmapDatabase`` or a read-only
+    ``DatabaseReader``) and hand each batch's verdicts to ``write`` (a journaled transaction,
+    or a shard file).
 
     The network scores batch k + 1 while the thread pool estimates batch k: on a CPU the two
     take comparable time (mutual-nearest-neighbour matches: 40 % network, 60 % estimation),
     and each pair's result is the same as without the overlap.
     """
-    reader = PairReader(db)
+    reader = PairReader(source)
     threads = run.num_threads or os.cpu_count() or 1
     with progress_bar(len(todo), run.progress) as progress, ThreadPoolExecutor(threads) as pool:
         pending = None
         for chunk_ids in batches(todo, run.batch_size):
-            chunk = list(db.iter_pairs(chunk_ids))
+            chunk = list(source.iter_pairs(chunk_ids))
             scored = score_chunk(model, reader, chunk, device)
             submitted = submit_chunk(pool, reader, chunk, scored, options)
             if pending is not None:
-                finish_chunk(db, pending, report, on_pair, progress)
+                finish_chunk(pending, write, report, on_pair, progress)
             pending = submitted
         if pending is not None:
-            finish_chunk(db, pending, report, on_pair, progress)
+            finish_chunk(pending, write, report, on_pair, progress)
 
 
-def finish_chunk(db, submitted, report, on_pair, progress) -> None:
-    """Wait for one batch's decisions, write them (one journaled transaction) and count them."""
-    results = collect_chunk(submitted, on_pair)
-    # A dry run writes too, into its scratch copy, so the graph stage sees its pairs.
-    write_journaled(db, [(p.image_id1, p.image_id2, g) for p, g, _ in results])
-    for pair, geometry, scored in results:
-        report.matches += len(pair.matches)
-        report.pairs_unscored += not scored
-        if geometry is None:
+def finish_chunk(submitted, write, report, on_pair, progress) -> None:
+    """Wait for one batch's decisions, write them and count them."""
+    decided = collect_chunk(submitted, on_pair)
+    write(decided)
+    count_decided(report, decided)
+    progress.update(len(decided))
+
+
+def count_decided(report: VerifyReport, decided: Sequence[DecidedPair]) -> None:
+    for pair in decided:
+        report.matches += pair.num_matches
+        report.pairs_unscored += not pair.scored
+        if pair.geometry is None:
             report.pairs_rejected += 1
         else:
             report.pairs_verified += 1
-            report.inliers += len(geometry.inlier_matches)
-    progress.update(len(results))
+            report.inliers += len(pair.geometry.inlier_matches)
 
 
 def write_journaled(db: ColmapDatabase, items: list) -> None:
@@ -341,12 +541,7 @@ def verify_view_graph(
     path = Path(path)
     start = time.perf_counter()
     with start_run(path, run), open_target(path, run, writes=True) as target:
-        report = VerifyReport(
-            database=str(path if run.dry_run else target.path),
-            dry_run=run.dry_run,
-            backup=target.backup and str(target.backup),
-            backup_made=target.backup_made,
-        )
+        report = target_report(path, target, run, rule)
         with ColmapDatabase(target.path) as db:
             check_view_graph(db, rule, run.batch_size, report, on_graph)
     report.seconds = time.perf_counter() - start
@@ -373,10 +568,9 @@ def submit_chunk(executor: ThreadPoolExecutor, reader, chunk, scored, options):
     return chunk, inputs, logits, futures
 
 
-def collect_chunk(submitted, on_pair) -> list:
-    """[(ImagePair, geometry or None, whether the network scored it)] of one submitted batch;
-    ``on_pair`` runs in this thread, in pair order. A pair too small to score counts as
-    scored: it is rejected."""
+def collect_chunk(submitted, on_pair) -> list[DecidedPair]:
+    """The verdicts of one submitted batch, in pair order; ``on_pair`` runs in this thread.
+    A pair too small to score counts as scored: it is rejected."""
     chunk, inputs, logits, futures = submitted
     decided = {}
     for item, pair_logits, future in zip(inputs, logits, futures, strict=True):
@@ -384,7 +578,10 @@ def collect_chunk(submitted, on_pair) -> list:
         decided[item.pair.pair_id] = geometry, has_scores(pair_logits)
         if on_pair is not None:
             on_pair(item, pair_logits, geometry)
-    return [(p, *decided.get(p.pair_id, (None, True))) for p in chunk]
+    return [
+        DecidedPair(p.image_id1, p.image_id2, len(p.matches), *decided.get(p.pair_id, (None, True)))
+        for p in chunk
+    ]
 
 
 def progress_bar(total: int, enabled: bool):

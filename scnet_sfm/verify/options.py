@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..device import check_device_name
 from ..errors import ConfigError
 from ..two_view import GeometryOptions
 from .graph import GraphOptions
+
+if TYPE_CHECKING:
+    from .shards import Shard
 
 MODES = ("hybrid", "threshold")
 
@@ -66,6 +70,9 @@ class VerifyRun:
             earlier run's backup there holds the original and is kept instead.
         output: write into a copy at this path instead of changing the input.
         progress: show a progress bar on stderr.
+        shard: verify only this shard of the pairs into its shard folder and leave the
+            database unchanged (``--shard i/n``, for schedulers); ``merge_shards`` commits.
+        shard_dir: where shard folders go (default ``<database>.scnet-sfm-shards``).
     """
 
     device: str = "auto"
@@ -76,6 +83,8 @@ class VerifyRun:
     backup: bool = True
     output: Path | None = None
     progress: bool = True
+    shard: Shard | None = None
+    shard_dir: Path | None = None
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
