@@ -71,7 +71,6 @@ from .shards import (
     DecidedPair,
     Shard,
     ShardWriter,
-    batch_files,
     default_shard_dir,
     finished_pair_ids,
     iter_batches,
@@ -421,9 +420,24 @@ def commit_shards(path: Path, options, run: VerifyRun, on_graph=None) -> VerifyR
     input are deleted."""
     shard_dir = shard_dir_of(path, run)
     settings = settings_of(options)
-    files = batch_files(shard_dir)
-    graph_due = options.use_graph and (bool(files) or not colmap.graph_is_current(path))
-    with open_target(path, run, writes=bool(files) or graph_due) as target:
+    # Read (and their settings checked) before anything opens the database.
+    verdicts = finished_pair_ids(shard_dir, settings)
+    pair_ids, todo = pending_pair_ids(path, run.overwrite)
+    # The stage runs once no pair lacks a verdict, after new ones or an unfinished stage.
+    graph_due = (
+        options.use_graph
+        and not set(todo) - verdicts.keys()
+        and (bool(verdicts) or not colmap.graph_is_current(path))
+    )
+    if not verdicts and not graph_due:  # nothing to write: leave the file untouched
+        return VerifyReport(
+            str(path),
+            pairs_total=len(pair_ids),
+            pairs_skipped=len(pair_ids) - len(todo),
+            pairs_pending=len(todo),
+            mode=options.mode,
+        )
+    with open_target(path, run, writes=True) as target:
         report = target_report(path, target, run, options)
         if run.overwrite and not run.dry_run:
             colmap.reset_journal(target.path)
