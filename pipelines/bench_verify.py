@@ -11,13 +11,16 @@ package has them, else a randomly initialized model: the network's cost does not
 weights). Peak RSS is measured in a fresh subprocess per run, so it is that run's own.
 ``--database NAME=PATH`` adds real raw-match databases (e.g. bench_graph's ratio and MNN
 databases of Strecha): pairs/s of COLMAP and of verify, and verify's start-up (interpreter and
-imports; the run's own time includes loading the weights).
+imports; the run's own time includes loading the weights). ``--ranks N`` times
+``torchrun --nproc-per-node N`` with one thread per rank against one process with one thread,
+on the ``--pairs`` database and on each ``--database``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import resource
 import subprocess
 import sys
@@ -146,6 +149,42 @@ def real_match_rows(databases: tuple[str, ...], work: Path, weights: Path) -> li
     return lines
 
 
+def timed_verify(database: Path, work: Path, weights: Path, ranks: int) -> dict:
+    """A whole `verify` command on a fresh copy, one thread per process (``ranks`` > 1:
+    under torchrun); its own report (rank 0's covers the job) and the wall time."""
+    target = work / f"ranks{ranks}-{database.name}"
+    fresh_copy(database, target)
+    launcher = ["-m", "torch.distributed.run", "--nproc-per-node", str(ranks)] if ranks > 1 else []
+    command = [sys.executable, *launcher, "-m", "scnet_sfm.cli", "verify", str(target)]
+    command += ["--weights", str(weights), "--device", "cpu", "--num-threads", "1"]
+    command += ["--json", "--quiet", "--no-backup"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    start = time.perf_counter()
+    result = subprocess.run(command, capture_output=True, text=True, check=True, env=env)
+    report = json.loads(result.stdout)
+    report["wall_seconds"] = time.perf_counter() - start
+    return report
+
+
+def rank_rows(databases: dict[str, Path], work: Path, weights: Path, ranks: int) -> list[str]:
+    """A row per database: one process with one thread against ``ranks`` torchrun ranks with
+    one thread each (pairs/s from the run's own timer: weights, scoring, commit, graph)."""
+    lines = [
+        f"| database | pairs | 1 process, 1 thread: pairs/s | {ranks} ranks, 1 thread each: "
+        "pairs/s | speed-up | wall s (1 / ranks) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, database in databases.items():
+        one, many = (timed_verify(database, work, weights, n) for n in (1, ranks))
+        rate = [(r["pairs_verified"] + r["pairs_rejected"]) / r["seconds"] for r in (one, many)]
+        lines.append(
+            f"| {name} | {one['pairs_total']} | {rate[0]:.2f} | {rate[1]:.2f} | "
+            f"{rate[1] / rate[0]:.2f}x | {one['wall_seconds']:.0f} / {many['wall_seconds']:.0f} |"
+        )
+        click.echo(lines[-1], err=True)
+    return lines
+
+
 @click.command()
 @click.option("--pairs", default=1000, show_default=True, help="pairs for the speed comparison")
 @click.option(
@@ -167,9 +206,20 @@ def real_match_rows(databases: tuple[str, ...], work: Path, weights: Path) -> li
     metavar="NAME=PATH",
     help="a raw-match database of real images to time as well (repeatable)",
 )
+@click.option(
+    "--ranks",
+    default=0,
+    show_default=True,
+    help="also time torchrun with this many ranks against one process (0: not)",
+)
 @click.option("--case", hidden=True)
 def main(
-    pairs: int, memory_pairs: str, out: Path, databases: tuple[str, ...], case: str | None
+    pairs: int,
+    memory_pairs: str,
+    out: Path,
+    databases: tuple[str, ...],
+    ranks: int,
+    case: str | None,
 ) -> None:
     if case:
         method, database, weights = json.loads(case)
@@ -213,6 +263,10 @@ def main(
         click.echo(lines[-1], err=True)
     if databases:
         lines += ["", *real_match_rows(databases, out, preset_weights("small", out))]
+    if ranks > 1:
+        named = {f"synthetic {pairs}": source}
+        named |= {n: Path(p) for n, _, p in (entry.partition("=") for entry in databases)}
+        lines += ["", *rank_rows(named, out, preset_weights("small", out), ranks)]
     table = "\n".join(lines)
     (out / "table.md").write_text(table + "\n")
     click.echo(table)

@@ -267,3 +267,29 @@ def test_a_split_dry_run_is_refused(synthetic_scene, tiny_weights):
     run = VerifyRun(progress=False, dry_run=True, shard=Shard(0, 2))
     with pytest.raises(ConfigError, match="dry run cannot be split"):
         verify_database(synthetic_scene.database_path, VerifyOptions(weights=tiny_weights), run)
+
+
+def test_a_merge_while_a_shard_job_runs_commits_what_has_finished(
+    scene_and_reference, tiny_weights
+):
+    path, expected = scene_and_reference
+    command = [sys.executable, "-m", "scnet_sfm.cli", "verify", str(path), "--shard", "0/1"]
+    command += [
+        "--weights",
+        str(tiny_weights),
+        "--batch-size",
+        "1",
+        "--num-threads",
+        "1",
+        "--quiet",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    wait_for_progress(default_shard_dir(path) / "0-of-1" / PROGRESS_NAME, process, 3)
+    options = VerifyOptions(weights=tiny_weights)
+    early = merge_shards(path, options, QUIET)
+    assert early.pairs_verified + early.pairs_rejected >= 3
+    assert early.pairs_pending > 0 and early.graph_pairs == 0
+    assert process.wait(timeout=240) == 0
+    merge_shards(path, options, QUIET)
+    assert geometries(path) == expected

@@ -466,9 +466,11 @@ def run_batches(source, model, todo, options, run, device, report, on_pair, writ
     ``DatabaseReader``) and hand each batch's verdicts to ``write`` (a journaled transaction,
     or a shard file).
 
-    The network scores batch k + 1 while the thread pool estimates batch k: on a CPU the two
-    take comparable time (mutual-nearest-neighbour matches: 40 % network, 60 % estimation),
-    and each pair's result is the same as without the overlap.
+    With more than one thread, the network scores batch k + 1 while the thread pool
+    estimates batch k: on a CPU the two take comparable time (mutual-nearest-neighbour
+    matches: 40 % network, 60 % estimation). With one thread they take turns, so that a
+    process given one core (a torchrun rank among as many as there are cores) uses one.
+    Each pair's result is the same either way.
     """
     reader = PairReader(source)
     threads = run.num_threads or os.cpu_count() or 1
@@ -481,6 +483,9 @@ def run_batches(source, model, todo, options, run, device, report, on_pair, writ
             if pending is not None:
                 finish_chunk(pending, write, report, on_pair, progress)
             pending = submitted
+            if threads == 1:
+                finish_chunk(pending, write, report, on_pair, progress)
+                pending = None
         if pending is not None:
             finish_chunk(pending, write, report, on_pair, progress)
 

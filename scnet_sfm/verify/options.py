@@ -63,7 +63,9 @@ class VerifyRun:
     Attributes:
         device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``, for SC-Net.
         batch_size: pairs per database transaction (each pair is scored alone).
-        num_threads: threads for pycolmap's estimation (it releases the GIL); 0 = all cores.
+        num_threads: threads for pycolmap's estimation (it releases the GIL); 0 = all cores
+            (under torchrun: the cores shared among the host's ranks). With 1 the network and
+            the estimation take turns on one core instead of overlapping.
         overwrite: re-verify pairs this tool already verified.
         dry_run: score and estimate but write nothing.
         backup: copy the database to ``<database>.bak`` before changing it in place; an

@@ -19,6 +19,7 @@ torchrun job once every rank has finished) commits them in its usual journaled t
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -33,6 +34,7 @@ import h5py
 import numpy as np
 import pycolmap
 
+from ..colmap.lock import LOCK_SUFFIX, exclusive_run
 from ..errors import ConfigError, DatabaseError
 from ..model.weights import default_weights_path
 from .graph import GraphOptions
@@ -256,6 +258,17 @@ def iter_batches(shard_dir: Path, settings: str) -> Iterator[tuple[Path, list[De
 
 
 def remove_shard_dir(shard_dir: Path) -> None:
-    """Remove the shard dir once every batch in it is committed (partial files included)."""
-    if shard_dir.is_dir() and not batch_files(shard_dir):
+    """Remove the shard dir once every batch in it is committed and no job is writing into
+    it (a ``--merge`` may run while shard jobs still do)."""
+    if not shard_dir.is_dir():
+        return
+    names = {path.name.removesuffix(LOCK_SUFFIX) for path in shard_dir.iterdir()}
+    with contextlib.ExitStack() as held:
+        for name in names:
+            if any((shard_dir / name).glob("batch-*.h5")):
+                return
+            try:
+                held.enter_context(exclusive_run(shard_dir / name))
+            except DatabaseError:  # its job holds the lock: it is still running
+                return
         shutil.rmtree(shard_dir)
