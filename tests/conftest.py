@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -183,3 +186,14 @@ def wait_for_journal_lines(path: Path, process, lines: int, timeout_s: float = 1
         if journal.exists() and journal.read_text().count("\n") >= lines:
             return
         time.sleep(0.01)
+
+
+def start_verify(path: Path, weights: Path, *extra: str, launcher: tuple[str, ...] = ()):
+    """``scnet-sfm verify PATH --weights WEIGHTS --quiet EXTRA`` in a subprocess with one
+    OpenMP thread (``launcher``: e.g. torchrun's module and flags before ``-m scnet_sfm.cli``)."""
+    command = [sys.executable, *launcher, "-m", "scnet_sfm.cli", "verify", str(path)]
+    command += ["--weights", str(weights), "--quiet", *extra]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(
+        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )

@@ -10,7 +10,6 @@ import signal
 import socket
 import sqlite3
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import start_verify
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, journal_path
@@ -74,28 +74,9 @@ def free_port() -> int:
 
 
 def torchrun_verify(path: Path, weights: Path, *extra: str) -> subprocess.Popen:
-    command = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--nproc-per-node",
-        "2",
-        "--master-port",
-        str(free_port()),
-        "-m",
-        "scnet_sfm.cli",
-        "verify",
-        str(path),
-        "--weights",
-        str(weights),
-        "--quiet",
-        "--no-backup",
-        *extra,
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(
-        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    launcher = ("-m", "torch.distributed.run", "--nproc-per-node", "2")
+    launcher += ("--master-port", str(free_port()))
+    return start_verify(path, weights, "--no-backup", *extra, launcher=launcher)
 
 
 def finished(process: subprocess.Popen, timeout_s: float = 240) -> tuple[int, str, str]:
@@ -156,24 +137,8 @@ def wait_for_progress(path: Path, process, pairs: int, timeout_s: float = 180) -
 
 def test_a_killed_shard_job_resumes_where_it_stopped(make_scene, tiny_weights):
     path = make_scene(images_per_camera=5).database_path
-    command = [
-        sys.executable,
-        "-m",
-        "scnet_sfm.cli",
-        "verify",
-        str(path),
-        "--weights",
-        str(tiny_weights),
-        "--shard",
-        "1/2",
-        "--batch-size",
-        "1",
-        "--num-threads",
-        "1",
-        "--quiet",
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    one_at_a_time = ("--batch-size", "1", "--num-threads", "1")
+    process = start_verify(path, tiny_weights, "--shard", "1/2", *one_at_a_time)
     state = wait_for_progress(default_shard_dir(path) / "1-of-2" / PROGRESS_NAME, process, 3)
     process.send_signal(signal.SIGKILL)
     process.wait()
@@ -273,18 +238,8 @@ def test_a_merge_while_a_shard_job_runs_commits_what_has_finished(
     scene_and_reference, tiny_weights
 ):
     path, expected = scene_and_reference
-    command = [sys.executable, "-m", "scnet_sfm.cli", "verify", str(path), "--shard", "0/1"]
-    command += [
-        "--weights",
-        str(tiny_weights),
-        "--batch-size",
-        "1",
-        "--num-threads",
-        "1",
-        "--quiet",
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    one_at_a_time = ("--batch-size", "1", "--num-threads", "1")
+    process = start_verify(path, tiny_weights, "--shard", "0/1", *one_at_a_time)
     wait_for_progress(default_shard_dir(path) / "0-of-1" / PROGRESS_NAME, process, 3)
     options = VerifyOptions(weights=tiny_weights)
     early = merge_shards(path, options, QUIET)

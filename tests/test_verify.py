@@ -5,18 +5,15 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
 import signal
 import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import wait_for_journal_lines
+from conftest import start_verify, wait_for_journal_lines
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, journal_path
@@ -258,21 +255,7 @@ def test_kill_during_run_leaves_consistent_database_and_rerun_completes(
     scene = make_scene(images_per_camera=5)  # 10 images, 45 pairs
     path = scene.database_path
     matches_before = raw_matches(path)
-    command = [
-        sys.executable,
-        "-m",
-        "scnet_sfm.cli",
-        "verify",
-        str(path),
-        "--weights",
-        str(tiny_weights),
-        "--batch-size",
-        "1",
-        "--quiet",
-        "--no-backup",
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process = start_verify(path, tiny_weights, "--batch-size", "1", "--no-backup")
     wait_for_journal_lines(path, process, 3)
     assert process.poll() is None, "verify finished before it could be killed"
     process.send_signal(signal.SIGKILL)
