@@ -15,7 +15,12 @@ from scnet_sfm.data.synthetic import (
 )
 from scnet_sfm.errors import ConfigError, WeightsError
 from scnet_sfm.model import SCNet, SCNetConfig, weighted_eight_point
-from scnet_sfm.model.loss import LossConfig, scnet_loss
+from scnet_sfm.model.loss import (
+    LossConfig,
+    adaptive_temperature,
+    classification_loss,
+    scnet_loss,
+)
 from scnet_sfm.model.weights import load_weights, save_weights
 
 TINY = SCNetConfig.preset("tiny")
@@ -134,6 +139,53 @@ def test_weighted_eight_point_recovers_known_essential():
     truth = pair.E / np.linalg.norm(pair.E)
     error = min(np.linalg.norm(estimate - truth), np.linalg.norm(estimate + truth))
     assert error < 1e-3
+
+
+def test_weighted_eight_point_solves_in_fp64():
+    # Guessed-focal coordinates are small, so the unnormalized Gram matrix spans many orders of
+    # magnitude: an fp32 solve was 1e-4 off there, the fp64 one is at fp32 input precision.
+    options = SyntheticPairOptions(
+        num_correspondences=400, inlier_ratio=(0.5, 0.5), noise=0.0, guessed_focal=True
+    )
+    for seed in range(3):
+        pair = random_pair(np.random.default_rng(5 + seed), options)
+        inliers = torch.from_numpy(pair.distances < 1e-10)[None].float()
+        estimate = weighted_eight_point(torch.from_numpy(pair.corr)[None], inliers)[0]
+        assert estimate.dtype == torch.float32
+        truth = pair.E / np.linalg.norm(pair.E)
+        estimate = estimate.double().numpy()
+        assert min(np.linalg.norm(estimate - truth), np.linalg.norm(estimate + truth)) < 1e-6
+
+
+def test_adaptive_temperature_is_clnets():
+    threshold = 1e-4
+    distances = torch.tensor([0.0, 0.5e-4, 1e-4, 0.0, 5e-4])
+    labels = torch.tensor([True, True, True, False, False])
+    tau = adaptive_temperature(distances, labels, threshold)
+    # exp(-|d - t| / t): 1/e for a clean inlier, 1 at the threshold; outliers keep 1.
+    expected = torch.tensor([np.exp(-1.0), np.exp(-0.5), 1.0, 1.0, 1.0], dtype=torch.float32)
+    torch.testing.assert_close(tau, expected)
+
+
+def test_inlier_weight_is_clamped_at_one():
+    # 3 inliers, 1 outlier: negatives / positives = 1/3 would down-weight the inliers.
+    distances = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
+    logits = torch.tensor([[0.3, -0.2, 0.1, 0.4]])
+    loss = classification_loss(logits, distances, None, 1e-4)
+    tau = torch.tensor([[np.exp(-1.0)] * 3 + [1.0]], dtype=torch.float32)
+    labels = torch.tensor([[1.0, 1.0, 1.0, 0.0]])
+    expected = torch.nn.functional.binary_cross_entropy_with_logits(tau * logits, labels)
+    torch.testing.assert_close(loss, expected)
+
+
+@pytest.mark.parametrize("detach", [False, True])
+def test_detached_soft_filter_stops_the_gradient_into_earlier_heads(detach):
+    model = SCNet(replace(TINY, detach_soft_filter=detach)).train()
+    out = model(random_corr(2, 64))
+    out["logits"].sum().backward()  # the last layer's logits only
+    # The first layer's head reaches the last logits only through soft filtering.
+    gradient = model.layers[0].head.weight.grad
+    assert (gradient is None or not gradient.abs().sum() > 0) == detach
 
 
 def test_guessed_focal_pairs_are_what_verify_sees_without_exif():

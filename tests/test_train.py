@@ -69,11 +69,16 @@ def test_shipped_configs_parse():
 
 
 def test_schedule_scales_with_run_length():
-    config = TrainConfig(steps=1000)
-    assert config.lr_at(0) == pytest.approx(1e-4)
-    assert config.lr_at(80) == pytest.approx(1e-4 - 9.6e-5 / 2)
-    assert config.lr_at(160) == pytest.approx(4e-6)
-    assert config.lr_at(999) == pytest.approx(4e-6)
+    config = TrainConfig(steps=1000)  # ConvMatch: halved once 80k of 500k steps are done
+    assert config.lr_at(0) == config.lr_at(159) == pytest.approx(1e-4)
+    assert config.lr_at(160) == config.lr_at(999) == pytest.approx(5e-5)
+    linear = TrainConfig(steps=1000, lr_schedule="linear")
+    assert linear.lr_at(0) == pytest.approx(1e-4)
+    assert linear.lr_at(80) == pytest.approx(1e-4 - 9.6e-5 / 2)
+    assert linear.lr_at(160) == pytest.approx(4e-6)
+    assert linear.lr_at(999) == pytest.approx(4e-6)
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        TrainConfig(lr_schedule="cosine")
     assert config.loss_config().regression_start_step == 40
     assert TrainConfig(regression_start_fraction=None).loss_config() == config.loss
 

@@ -28,6 +28,7 @@ val_batch_size: 16
 steps: 4000
 # Twice the pre-training rate: the new data should move the weights within one short run.
 lr: 2.0e-4
+lr_schedule: linear
 lr_final: 4.0e-6
 lr_decay_fraction: 1.0
 # The initial weights already trained with lambda 0.5: keep it on from the first step.

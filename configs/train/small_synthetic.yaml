@@ -25,6 +25,7 @@ batch_size: 8
 val_batch_size: 16
 steps: 3000
 lr: 1.0e-4
+lr_schedule: linear
 lr_final: 4.0e-6
 # The paper decays over its first 16% (80k of 500k steps), then trains 420k more steps at
 # 4e-6. A 3000-step run is ~1% of the paper's samples and far from converged: decaying over

@@ -28,6 +28,7 @@ batch_size: 8
 val_batch_size: 16
 steps: 3000
 lr: 1.0e-4
+lr_schedule: linear
 lr_final: 4.0e-6
 lr_decay_fraction: 1.0
 # The initial weights already trained with lambda 0.5: keep it on from the first step.

@@ -36,16 +36,20 @@ class LossConfig:
 
 
 def adaptive_temperature(distances: torch.Tensor, labels: torch.Tensor, threshold: float):
-    """CLNet's adaptive temperature: inliers near the threshold get a softer logit.
+    """CLNet's adaptive temperature, which SC-Net adopts: ``tau = exp(-|d - t| / t)`` for
+    labelled inliers (1/e at d = 0, 1 at the threshold t), ``tau = 1`` for outliers.
 
-    ``tau = exp(-d / threshold)`` for labelled inliers (1 at d = 0, 1/e at the threshold),
-    ``tau = 1`` for outliers, so ambiguous labels pull the logit less.
+    As in CLNet's and MSGSA's code: an inlier right at the threshold keeps the full logit, and
+    a clean one at d = 0 a scaled one, so the loss on a confident inlier saturates later.
     """
-    return torch.where(labels, torch.exp(-distances / threshold), torch.ones_like(distances))
+    tau = torch.exp(-(distances - threshold).abs() / threshold)
+    return torch.where(labels, tau, torch.ones_like(distances))
 
 
 def classification_loss(logits, distances, mask, threshold: float) -> torch.Tensor:
-    """Class-balanced BCE (OANet's positive weighting) on ``tau * logits``, padding ignored.
+    """Class-balanced BCE on ``tau * logits``, padding ignored: inliers weighted by
+    max(negatives / positives, 1) (OANet, CLNet), so that a pair with more inliers than
+    outliers does not down-weight its inliers.
 
     logits, distances [B, N]; mask [B, N] bool or None. Returns a scalar.
     """
@@ -54,7 +58,8 @@ def classification_loss(logits, distances, mask, threshold: float) -> torch.Tens
     positives = (labels & valid).sum(dim=-1, keepdim=True).clamp(min=1)
     negatives = (~labels & valid).sum(dim=-1, keepdim=True).clamp(min=1)
     tau = adaptive_temperature(distances, labels, threshold)
-    weight = torch.where(labels, negatives / positives, torch.ones_like(distances)) * valid
+    balance = (negatives / positives).clamp(min=1)
+    weight = torch.where(labels, balance, torch.ones_like(distances)) * valid
     loss = F.binary_cross_entropy_with_logits(
         tau * logits.float(), labels.float(), weight=weight.float(), reduction="none"
     )

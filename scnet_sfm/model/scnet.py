@@ -45,6 +45,9 @@ class SCNetConfig:
         msffn_expansion: hidden width factor of the MSFFN.
         msffn_recursions: recursive LN skips r = 0..R-1 in eq. 13 (paper: 3).
         resblocks: ResBlocks before the logit / weight head of each layer (paper: 2).
+        detach_soft_filter: the previous layer's logits enter soft filtering (eq. 7) without
+            a gradient, as in OANet's and MSGSA's code; training only (docs/training.md says
+            which the shipped weights used).
     """
 
     num_layers: int = 6
@@ -60,6 +63,7 @@ class SCNetConfig:
     msffn_expansion: float = 2.0
     msffn_recursions: int = 3
     resblocks: int = 2
+    detach_soft_filter: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "encoder_depths", tuple(self.encoder_depths))
@@ -177,12 +181,14 @@ def weighted_eight_point(corr: torch.Tensor, weights: torch.Tensor) -> torch.Ten
         corr: [B, N, 4] normalized (x1, y1, x2, y2).
         weights: [B, N] non-negative, zero for padding.
     Returns:
-        E: [B, 3, 3] with x2^T E x1 = 0, unit Frobenius norm. Always fp32 on the input's device:
-        the 9 x 9 eigen-problem loses the smallest eigenvector in half precision.
+        E: [B, 3, 3] fp32 with x2^T E x1 = 0, unit Frobenius norm. The solve runs in fp64: the
+        Gram matrix is not normalized, so its entries span many orders of magnitude, and the
+        9 x 9 eigen-problem loses precision in fp32 (and the eigenvector in half precision);
+        at 9 x 9 fp64 costs nothing.
     """
     with torch.autocast(device_type=corr.device.type, enabled=False):
-        corr = corr.float()
-        weights = weights.float()
+        corr = corr.double()
+        weights = weights.double()
         x1, y1, x2, y2 = corr.unbind(dim=-1)
         ones = torch.ones_like(x1)
         rows = torch.stack([x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, ones], dim=-1)
@@ -191,7 +197,8 @@ def weighted_eight_point(corr: torch.Tensor, weights: torch.Tensor) -> torch.Ten
         gram = rows.transpose(1, 2) @ (rows * weights[..., None])
         _, eigenvectors = torch.linalg.eigh(gram)
         essential = eigenvectors[..., 0].reshape(-1, 3, 3)
-    return essential / essential.flatten(1).norm(dim=-1)[:, None, None].clamp(min=1e-12)
+        essential = essential / essential.flatten(1).norm(dim=-1)[:, None, None].clamp(min=1e-12)
+    return essential.float()
 
 
 # --------------------------------------------------------------------------------------------
@@ -614,6 +621,7 @@ class RectifyingLayer(nn.Module):
         self.recovery = PositionAwareAttention(config.channels, config.num_heads)
         self.resblocks = nn.ModuleList(ResBlock(config.channels) for _ in range(config.resblocks))
         self.head = nn.Linear(config.channels, 2)
+        self.detach_soft_filter = config.detach_soft_filter
 
     def forward(self, motion, grid_embedding, correlation, previous_logits, mask):
         """motion M^l [B, N, C], grid_embedding G [B, K*K, C], correlation S [B, K*K, N].
@@ -621,7 +629,11 @@ class RectifyingLayer(nn.Module):
         Returns M^{l+1} [B, N, C], logits [B, N], regression weights [B, N].
         """
         batch, _, channels = motion.shape
-        soft_filter = None if previous_logits is None else torch.sigmoid(previous_logits)
+        soft_filter = None
+        if previous_logits is not None:
+            if self.detach_soft_filter:
+                previous_logits = previous_logits.detach()
+            soft_filter = torch.sigmoid(previous_logits)
         field = self.regularization(grid_embedding, motion, correlation, soft_filter, mask)
         field = field.view(batch, self.grid_size, self.grid_size, channels)
         field = self.adjustment(field).reshape(batch, -1, channels)

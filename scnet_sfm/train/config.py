@@ -2,11 +2,14 @@
 
 Schedule. The paper (Implement Details) trains 500k steps with Adam, "an initial learning rate
 of 1e-4, decaying by a factor of 9.6e-5 over the first 80k steps", and lambda going from 0 to
-0.5 after 20k steps. We read the decay as an absolute amount: the learning rate falls linearly
-by 9.6e-5, from 1e-4 to 4e-6, over the first 80k / 500k = 16% of the run and stays at 4e-6
-after. A multiplicative reading (1e-4 * 9.6e-5, or (1 - 9.6e-5) per step) would end near 1e-8
-and freeze the remaining 420k steps, which the paper's long schedule would not do. For runs of
-another length both points scale with the run: ``lr_decay_fraction`` (0.16) and
+0.5 after 20k steps. ConvMatch, the baseline the paper builds on, uses the same 1e-4 and the
+same 80k steps and halves the rate at 80k; that is the default reading here
+(``lr_schedule: step``: lr times ``lr_decay_factor`` from ``lr_decay_fraction`` of the run
+on). The other reading, ``lr_schedule: linear``, takes the decay as an absolute amount: the
+rate falls linearly from 1e-4 to ``lr_final`` = 4e-6 over ``lr_decay_fraction`` of the run and
+stays there, which spends the remaining 84 % of the paper's run at 4 % of the rate; the
+shipped weights' configs use it over the whole run (docs/training.md). For runs of another
+length the points scale with the run: ``lr_decay_fraction`` (0.16) and
 ``regression_start_fraction`` (0.04) of ``steps``.
 """
 
@@ -24,6 +27,7 @@ from ..model.loss import LossConfig
 from ..model.scnet import SCNetConfig
 
 SYNTHETIC = "synthetic"
+LR_SCHEDULES = ("step", "linear")
 
 
 @dataclass(frozen=True)
@@ -75,9 +79,13 @@ class TrainConfig:
         val_batch_size: pairs per validation forward pass.
         steps: optimizer steps of the whole run.
         lr: initial Adam learning rate (paper: 1e-4).
-        lr_final: learning rate at the end of the decay (paper reading: 1e-4 - 9.6e-5).
-        lr_decay_fraction: share of ``steps`` over which lr falls linearly to lr_final
-            (paper: 80k of 500k).
+        lr_schedule: ``step`` (ConvMatch: lr times lr_decay_factor once lr_decay_fraction of
+            the run is done) or ``linear`` (lr falls linearly to lr_final over
+            lr_decay_fraction of the run, then stays).
+        lr_decay_factor: the step schedule's factor (ConvMatch: 0.5).
+        lr_final: the linear schedule's final rate (the absolute reading: 1e-4 - 9.6e-5).
+        lr_decay_fraction: where the step falls, or how long the linear decay lasts (paper:
+            80k of 500k).
         regression_start_fraction: share of ``steps`` after which lambda switches on (paper:
             20k of 500k); None uses ``loss.regression_start_step`` as given.
         grad_clip_norm: clip the global gradient norm to this (None: no clipping, as the paper).
@@ -101,6 +109,8 @@ class TrainConfig:
     val_batch_size: int = 16
     steps: int = 2500
     lr: float = 1e-4
+    lr_schedule: str = "step"
+    lr_decay_factor: float = 0.5
     lr_final: float = 4e-6
     lr_decay_fraction: float = 0.16
     regression_start_fraction: float | None = 0.04
@@ -128,10 +138,16 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and not 0 <= value <= 1:
                 raise ConfigError(f"{name} must be within [0, 1], got {value}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(
+                f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
         if not 0 < self.lr_final <= self.lr:
             raise ConfigError(
                 f"need 0 < lr_final <= lr, got lr {self.lr}, lr_final {self.lr_final}"
             )
+        if not 0 < self.lr_decay_factor <= 1:
+            raise ConfigError(f"lr_decay_factor must be in (0, 1], got {self.lr_decay_factor}")
         if self.device != "auto" and not self.device.startswith(("cpu", "cuda")):
             raise ConfigError(f"device must be auto, cpu or cuda[:index], got {self.device!r}")
 
@@ -165,8 +181,10 @@ class TrainConfig:
         return dataclasses.replace(self.loss, regression_start_step=start)
 
     def lr_at(self, step: int) -> float:
-        """Linear decay from lr to lr_final over the first lr_decay_fraction of the run."""
+        """The learning rate of ``step`` under ``lr_schedule`` (see the module docstring)."""
         decay_steps = self.lr_decay_fraction * self.steps
+        if self.lr_schedule == "step":
+            return self.lr * (self.lr_decay_factor if step >= decay_steps else 1.0)
         progress = 1.0 if decay_steps == 0 else min(step / decay_steps, 1.0)
         return self.lr + (self.lr_final - self.lr) * progress
 
