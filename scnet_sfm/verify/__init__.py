@@ -375,7 +375,12 @@ def verify_on_ranks(path, options, run, ranks, on_pair, on_graph) -> VerifyRepor
     start = time.perf_counter()
     shard = Shard(ranks.rank, ranks.world_size)
     cores = max(1, (os.cpu_count() or 1) // ranks.local_world_size)
-    rank_run = replace(run, num_threads=run.num_threads or cores, overwrite=False)
+    rank_run = replace(
+        run,
+        num_threads=run.num_threads or cores,
+        overwrite=False,
+        progress=run.progress and ranks.is_writer,  # one bar on the terminal, rank 0's
+    )
     with distributed.process_group(ranks), contextlib.ExitStack() as lock:
 
         def prepare():
