@@ -190,12 +190,15 @@ def test_fresh_copy_replaces_a_copy_and_its_sidecars(synthetic_scene, tmp_path):
     copy.write_bytes(b"old verified copy")
     sidecar = journal_path(copy)
     sidecar.write_text("old journal")
+    shards = tmp_path / "run[1].db.scnet-sfm-shards" / "0-of-2"
+    shards.mkdir(parents=True)
+    (shards / "batch-00000001.h5").write_bytes(b"an earlier run's verdicts")
     neighbour = tmp_path / "run[1]-sparse.db"
     neighbour.write_text("another method's copy")
     fresh_copy(synthetic_scene.database_path, copy)
     check_database(copy)
     assert matches_table(copy) == matches_table(synthetic_scene.database_path)
-    assert not sidecar.exists() and neighbour.exists()
+    assert not sidecar.exists() and not shards.parent.exists() and neighbour.exists()
 
 
 # --------------------------------------------------------------------------- reading

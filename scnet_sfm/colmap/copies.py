@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import glob
 import os
+import shutil
 import sqlite3
 from pathlib import Path
 
@@ -42,11 +43,15 @@ def copy_database(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> N
 
 def fresh_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
     """Copy a database to ``dst`` after removing ``dst`` and its sidecars (journal, WAL,
-    evaluation cache: every file whose name starts with ``dst``'s), so that a benchmark's
-    verified copy starts from the raw database with nothing of an earlier run left."""
+    evaluation cache, shard folder: everything whose name starts with ``dst``'s), so that a
+    benchmark's verified copy starts from the raw database with nothing of an earlier run
+    left."""
     dst = Path(dst)
     for stale in dst.parent.glob(f"{glob.escape(dst.name)}*"):
-        stale.unlink()
+        if stale.is_dir():
+            shutil.rmtree(stale)
+        else:
+            stale.unlink()
     copy_database(src, dst)
 
 
