@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+import torch.multiprocessing as mp
 from click.testing import CliRunner
 from conftest import start_verify
 
 from scnet_sfm.cli import main
-from scnet_sfm.colmap import ColmapDatabase, journal_path
-from scnet_sfm.errors import ConfigError
+from scnet_sfm.colmap import ColmapDatabase, exclusive_run, journal_path
+from scnet_sfm.errors import ConfigError, ScnetError
 from scnet_sfm.verify import Shard, VerifyOptions, VerifyRun, merge_shards, verify_database
 from scnet_sfm.verify.shards import PROGRESS_NAME, batch_files, default_shard_dir
 
@@ -248,3 +249,31 @@ def test_a_merge_while_a_shard_job_runs_commits_what_has_finished(
     assert process.wait(timeout=240) == 0
     merge_shards(path, options, QUIET)
     assert geometries(path) == expected
+
+
+def rank_worker(rank: int, port: int, path: str, weights: str, errors: str) -> None:
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        LOCAL_RANK=str(rank),
+        WORLD_SIZE="2",
+        LOCAL_WORLD_SIZE="2",
+    )
+    try:
+        verify_database(Path(path), VerifyOptions(weights=Path(weights)), QUIET)
+    except ScnetError as error:
+        (Path(errors) / f"rank{rank}.txt").write_text(str(error))
+
+
+def test_a_user_error_on_rank_zero_stops_every_rank_with_one_line(
+    synthetic_scene, tiny_weights, tmp_path
+):
+    path = synthetic_scene.database_path
+    before = path.read_bytes()
+    with exclusive_run(path):  # another run is writing this database
+        args = (free_port(), str(path), str(tiny_weights), str(tmp_path))
+        mp.spawn(rank_worker, args=args, nprocs=2, join=True)
+    assert "another scnet-sfm run is writing" in (tmp_path / "rank0.txt").read_text()
+    assert "rank 0 could not start" in (tmp_path / "rank1.txt").read_text()
+    assert path.read_bytes() == before
