@@ -868,6 +868,8 @@ def _write_scratch_database(
 # Samples of the two-point search for a translation under a known rotation: a clean pair of
 # matches among 10 % inliers is drawn with probability 0.01, so 2,000 draws miss it 2e-9 times.
 _TRANSLATION_SAMPLES = 2000
+_PRESCORED_MATCHES = 256  # matches every candidate translation is first scored on
+_FULLY_SCORED = 32  # candidates with the best such scores, then scored on every match
 
 
 def reverify_rejected(
@@ -962,21 +964,41 @@ def _agreeing_with_rotation(
     translations = np.cross(normals[samples[:, 0]], normals[samples[:, 1]])
     norms = np.linalg.norm(translations, axis=1)
     translations = translations[norms > 1e-12] / norms[norms > 1e-12, None]
-    for translation in translations:
-        inliers = finite & (_sampson(translation, rotation, rotated, rays2, normals) < threshold)
-        if inliers.sum() > best.sum():
-            best = inliers
-    return best
+    if not len(translations):
+        return best
+    # Scoring 2,000 candidates on every match took 0.26 s a pair on real matches. Score them
+    # on a random subset first, then only the most promising on every match: the right
+    # translation explains its share of the subset and stays among them.
+    subset = rng.choice(usable, size=min(len(usable), _PRESCORED_MATCHES), replace=False)
+    prescores = (
+        _sampson(translations, rotation, rotated[subset], rays2[subset], normals[subset])
+        < threshold
+    ).sum(axis=0)
+    promising = translations[np.argsort(-prescores, kind="stable")[:_FULLY_SCORED]]
+    counts = (_sampson(promising, rotation, rotated, rays2, normals) < threshold).sum(axis=0)
+    if counts.max() == 0:
+        return best
+    translation = promising[np.argmax(counts)]  # the first of the largest sets
+    return finite & (
+        _sampson(translation[None], rotation, rotated, rays2, normals)[:, 0] < threshold
+    )
 
 
-def _sampson(translation, rotation, rotated, rays2, normals) -> np.ndarray:
-    """(M,) Sampson distance of each match to E = [t]x R (rays z = 1)."""
-    residual = normals @ translation
-    line2 = np.cross(translation, rotated)  # E x1
-    line1 = np.cross(rays2, translation) @ rotation  # E^T x2
+def _sampson(translations, rotation, rotated, rays2, normals) -> np.ndarray:
+    """(M, T) Sampson distance of each match to E = [t]x R for each of the (T, 3)
+    ``translations`` (rays z = 1)."""
+    residual = normals @ translations.T
+    tx, ty, tz = translations.T  # (T,) each
+    rx, ry, rz = (rotated[:, [k]] for k in range(3))  # (M, 1) each
+    # E x1 = t x (R x1): its first two components.
+    line2 = (rz * ty - ry * tz, rx * tz - rz * tx)
+    # E^T x2 = R^T (x2 x t): x2 x t first, then its first two components through R.
+    x, y, z = (rays2[:, [k]] for k in range(3))
+    cross = (y * tz - z * ty, z * tx - x * tz, x * ty - y * tx)
+    line1 = [sum(cross[k] * rotation[k, j] for k in range(3)) for j in range(2)]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.abs(residual) / np.sqrt(
-            line2[:, 0] ** 2 + line2[:, 1] ** 2 + line1[:, 0] ** 2 + line1[:, 1] ** 2
+            line2[0] ** 2 + line2[1] ** 2 + line1[0] ** 2 + line1[1] ** 2
         )
 
 
