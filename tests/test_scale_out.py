@@ -7,7 +7,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import time
@@ -18,7 +17,7 @@ import pycolmap
 import pytest
 import torch.multiprocessing as mp
 from click.testing import CliRunner
-from conftest import start_verify
+from conftest import free_port, join_as_rank, start_verify
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, exclusive_run, journal_path
@@ -66,12 +65,6 @@ def scene_and_reference(make_scene, tiny_weights, tmp_path):
     expected = geometries(reference)
     assert len(expected) > 30
     return scene.database_path, expected
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def torchrun_verify(path: Path, weights: Path, *extra: str) -> subprocess.Popen:
@@ -252,14 +245,7 @@ def test_a_merge_while_a_shard_job_runs_commits_what_has_finished(
 
 
 def rank_worker(rank: int, port: int, path: str, weights: str, errors: str) -> None:
-    os.environ.update(
-        MASTER_ADDR="127.0.0.1",
-        MASTER_PORT=str(port),
-        RANK=str(rank),
-        LOCAL_RANK=str(rank),
-        WORLD_SIZE="2",
-        LOCAL_WORLD_SIZE="2",
-    )
+    join_as_rank(rank, 2, port)
     try:
         verify_database(Path(path), VerifyOptions(weights=Path(weights)), QUIET)
     except ScnetError as error:

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
+from conftest import free_port, join_as_rank
 from safetensors.torch import load_file
 
 from scnet_sfm.data.dataset import (
@@ -301,20 +300,8 @@ def test_a_resumed_run_from_before_the_f_score_rename_still_plots(tmp_path):
     assert figure.stat().st_size > 0
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def ddp_worker(rank: int, world_size: int, port: int, config: dict, output_dir: str) -> None:
-    os.environ.update(
-        MASTER_ADDR="127.0.0.1",
-        MASTER_PORT=str(port),
-        RANK=str(rank),
-        LOCAL_RANK=str(rank),
-        WORLD_SIZE=str(world_size),
-    )
+    join_as_rank(rank, world_size, port)
     result = fit(TrainConfig.from_dict(config), output_dir)
     state = {k: v.detach().clone() for k, v in result.model.state_dict().items()}
     torch.save(state, Path(output_dir) / f"rank{rank}.pt")

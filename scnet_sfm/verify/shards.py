@@ -43,7 +43,6 @@ from .options import VerifyOptions
 SHARDS_SUFFIX = ".scnet-sfm-shards"
 PROGRESS_NAME = "progress.json"
 _FORMAT = 1
-_CONFIG = pycolmap.TwoViewGeometryConfiguration
 
 
 @dataclass(frozen=True)
