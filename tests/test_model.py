@@ -21,6 +21,7 @@ from scnet_sfm.model.loss import (
     classification_loss,
     scnet_loss,
 )
+from scnet_sfm.model.scnet import PositionAwareAttention, masked_instance_norm
 from scnet_sfm.model.weights import load_weights, save_weights
 
 TINY = SCNetConfig.preset("tiny")
@@ -83,6 +84,46 @@ def test_padding_with_mask_leaves_real_outputs_unchanged():
         atol=1e-4,
         rtol=1e-3,
     )
+
+
+def test_context_norm_is_the_textbook_formula():
+    x = random_corr(2, 300, seed=5).repeat(1, 1, 8) * 3 + 1
+    expected = (x - x.mean(dim=1, keepdim=True)) / torch.sqrt(
+        x.var(dim=1, keepdim=True, unbiased=False) + 1e-5
+    )
+    torch.testing.assert_close(masked_instance_norm(x, None), expected, atol=1e-5, rtol=1e-5)
+    mask = torch.ones(2, 300, dtype=torch.bool)
+    mask[1, 200:] = False
+    masked = masked_instance_norm(x, mask)
+    torch.testing.assert_close(masked[1, :200], masked_instance_norm(x[1:, :200], None)[0])
+
+
+def test_position_aware_attention_is_equation_5():
+    """The fused arithmetic (scales on q and the head scalars, one batched GEMM) computes
+    softmax(Q K^T / sqrt(C_qk) + leaky_relu(alpha_h S / sqrt(C) + beta_h)) V."""
+    torch.manual_seed(0)
+    attention = PositionAwareAttention(32, 4).eval()
+    with torch.no_grad():
+        attention.alpha.uniform_(0.5, 2.0)
+        attention.beta.uniform_(-1.0, 1.0)
+    queries, keys = torch.randn(2, 16, 32), torch.randn(2, 50, 32)
+    correlation = torch.randn(2, 16, 50) * 4
+    q, k, v = (
+        attention.split_heads(layer(x))
+        for layer, x in ((attention.query, queries), (attention.key, keys), (attention.value, keys))
+    )
+    position = torch.nn.functional.leaky_relu(
+        attention.alpha[None, :, None, None] * correlation[:, None] / np.sqrt(32)
+        + attention.beta[None, :, None, None],
+        negative_slope=0.2,
+    )
+    weights = torch.softmax(q @ k.transpose(-1, -2) / np.sqrt(8) + position, dim=-1)
+    message = attention.merge((weights @ v).transpose(1, 2).reshape(queries.shape))
+    expected = queries + attention.update(torch.cat([attention.norm(queries), message], dim=-1))
+    with torch.no_grad():
+        torch.testing.assert_close(
+            attention(queries, keys, correlation), expected, atol=1e-5, rtol=1e-5
+        )
 
 
 def test_permuting_input_permutes_logits():

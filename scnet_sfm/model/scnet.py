@@ -163,15 +163,17 @@ def masked_fill_keys(scores: torch.Tensor, key_mask: torch.Tensor | None) -> tor
 
 def masked_instance_norm(x: torch.Tensor, mask: torch.Tensor | None, eps: float = 1e-5):
     """Context normalization over correspondences (OANet), ignoring padding. x [B, N, C]."""
+    # Spelled out rather than Tensor.var: on a CPU, var over dim 1 of [1, 4000, 128] took 4 ms
+    # against 0.6 ms for these elementwise passes, a fifth of a forward pass (docs/performance.md).
     if mask is None:
-        mean = x.mean(dim=1, keepdim=True)
-        var = x.var(dim=1, keepdim=True, unbiased=False)
+        centred = x - x.mean(dim=1, keepdim=True)
+        var = (centred * centred).mean(dim=1, keepdim=True)
     else:
         weight = mask[..., None].to(x.dtype)
         count = weight.sum(dim=1, keepdim=True).clamp(min=1)
-        mean = (x * weight).sum(dim=1, keepdim=True) / count
-        var = ((x - mean) ** 2 * weight).sum(dim=1, keepdim=True) / count
-    return (x - mean) / torch.sqrt(var + eps)
+        centred = x - (x * weight).sum(dim=1, keepdim=True) / count
+        var = (centred * centred * weight).sum(dim=1, keepdim=True) / count
+    return centred * torch.rsqrt(var + eps)
 
 
 def weighted_eight_point(corr: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -242,13 +244,21 @@ class PositionAwareAttention(nn.Module):
         q = self.split_heads(self.query(queries))
         k = self.split_heads(self.key(keys))
         v = self.split_heads(self.value(keys))
-        channels = q.shape[1] * q.shape[-1]
+        heads = self.num_heads
+        # The [B, H, Q, N] tensors dominate: scales go on the per-head scalars and on q, and
+        # the product with K is added to the position term inside one batched GEMM.
         position = F.leaky_relu(
-            self.alpha[None, :, None, None] * correlation[:, None] / math.sqrt(channels)
-            + self.beta[None, :, None, None],
+            torch.addcmul(
+                self.beta[None, :, None, None],
+                (self.alpha / math.sqrt(heads * self.head_dim))[None, :, None, None],
+                correlation[:, None],
+            ),
             negative_slope=0.2,
         )
-        scores = q @ k.transpose(-1, -2) / math.sqrt(self.head_dim) + position
+        q = q * (1.0 / math.sqrt(self.head_dim))
+        scores = torch.baddbmm(
+            position.flatten(0, 1), q.flatten(0, 1), k.flatten(0, 1).transpose(-1, -2)
+        ).view(position.shape)
         attention = torch.softmax(masked_fill_keys(scores, key_mask), dim=-1)
         if value_weights is not None:  # soft filtering, eq. 7: diag(sigmoid(z)) V
             v = v * value_weights[:, None, :, None]
