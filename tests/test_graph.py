@@ -14,6 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from scnet_sfm.colmap import ColmapDatabase
+from scnet_sfm.epipolar import sampson_error
 from scnet_sfm.errors import ConfigError, GeometryError
 from scnet_sfm.two_view import estimate_geometry
 from scnet_sfm.verify.graph import (
@@ -23,6 +24,8 @@ from scnet_sfm.verify.graph import (
     ROTATION,
     GraphOptions,
     GraphPair,
+    _sampson,
+    _sampson_forms,
     read_view_graph,
     reject_inconsistent_pairs,
 )
@@ -404,3 +407,22 @@ def test_wrong_pairs_that_share_their_error_are_cut() -> None:
         graph.add(image_id, 7, random_rotation(rng), "cross", 150)
     counts, _ = graph.outcome()
     assert counts == {("true", True): 11, ("cross", False): 10}
+
+
+def test_re_verification_scores_translations_by_the_sampson_distance() -> None:
+    """The candidates of a rejected pair's re-verification (all at once, as quadratic forms)
+    are scored by the Sampson distance to E = [t]x R, the one the rest of the tool uses."""
+    rng = np.random.default_rng(0)
+    rotation = random_rotation(rng)
+    rays1 = np.c_[rng.uniform(-0.6, 0.6, (200, 2)), np.ones(200)]
+    rays2 = np.c_[rng.uniform(-0.6, 0.6, (200, 2)), np.ones(200)]
+    translations = rng.normal(size=(7, 3))
+    translations /= np.linalg.norm(translations, axis=1, keepdims=True)
+    rotated = rays1 @ rotation.T
+    distances = _sampson(
+        translations, np.cross(rotated, rays2), _sampson_forms(rotation, rotated, rays2)
+    )
+    for column, t in enumerate(translations):
+        skew = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        expected = sampson_error(skew @ rotation, rays1[:, :2], rays2[:, :2])
+        np.testing.assert_allclose(distances[:, column], expected, rtol=1e-9)

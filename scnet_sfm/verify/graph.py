@@ -959,6 +959,8 @@ def _agreeing_with_rotation(
         return best
     rotated = rays1 @ rotation.T
     normals = np.cross(rotated, rays2)  # (M, 3): t . normal_k = 0 for an inlier
+    forms = _sampson_forms(rotation, rotated, rays2)
+    squared = threshold * threshold
     rng = np.random.default_rng(0)
     samples = rng.choice(usable, size=(_TRANSLATION_SAMPLES, 2))
     translations = np.cross(normals[samples[:, 0]], normals[samples[:, 1]])
@@ -970,36 +972,45 @@ def _agreeing_with_rotation(
     # on a random subset first, then only the most promising on every match: the right
     # translation explains its share of the subset and stays among them.
     subset = rng.choice(usable, size=min(len(usable), _PRESCORED_MATCHES), replace=False)
-    prescores = (
-        _sampson(translations, rotation, rotated[subset], rays2[subset], normals[subset])
-        < threshold
-    ).sum(axis=0)
+    prescores = (_sampson(translations, normals[subset], forms[subset]) < squared).sum(axis=0)
     promising = translations[np.argsort(-prescores, kind="stable")[:_FULLY_SCORED]]
-    counts = (_sampson(promising, rotation, rotated, rays2, normals) < threshold).sum(axis=0)
+    counts = (_sampson(promising, normals, forms) < squared).sum(axis=0)
     if counts.max() == 0:
         return best
     translation = promising[np.argmax(counts)]  # the first of the largest sets
-    return finite & (
-        _sampson(translation[None], rotation, rotated, rays2, normals)[:, 0] < threshold
-    )
+    return finite & (_sampson(translation[None], normals, forms)[:, 0] < squared)
 
 
-def _sampson(translations, rotation, rotated, rays2, normals) -> np.ndarray:
-    """(M, T) Sampson distance of each match to E = [t]x R for each of the (T, 3)
-    ``translations`` (rays z = 1)."""
-    residual = normals @ translations.T
-    tx, ty, tz = translations.T  # (T,) each
-    rx, ry, rz = (rotated[:, [k]] for k in range(3))  # (M, 1) each
-    # E x1 = t x (R x1): its first two components.
-    line2 = (rz * ty - ry * tz, rx * tz - rz * tx)
-    # E^T x2 = R^T (x2 x t): x2 x t first, then its first two components through R.
-    x, y, z = (rays2[:, [k]] for k in range(3))
-    cross = (y * tz - z * ty, z * tx - x * tz, x * ty - y * tx)
-    line1 = [sum(cross[k] * rotation[k, j] for k in range(3)) for j in range(2)]
+def _sampson(translations: np.ndarray, normals: np.ndarray, forms: np.ndarray) -> np.ndarray:
+    """(M, T) squared Sampson distance of each match to E = [t]x R for each of the (T, 3)
+    ``translations``: (t . normal)^2 / t^T S t, with the (M, 3) ``normals`` and the (M, 6)
+    quadratic ``forms`` of :func:`_sampson_forms`. Two matrix products score every candidate
+    at once (elementwise terms per candidate took 70 s of 100 on 1,447 rejected pairs)."""
+    tx, ty, tz = translations.T
+    monomials = np.stack([tx * tx, ty * ty, tz * tz, 2 * tx * ty, 2 * tx * tz, 2 * ty * tz])
+    residuals = normals @ translations.T
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.abs(residual) / np.sqrt(
-            line2[0] ** 2 + line2[1] ** 2 + line1[0] ** 2 + line1[1] ** 2
-        )
+        return residuals * residuals / (forms @ monomials)
+
+
+def _sampson_forms(rotation: np.ndarray, rotated: np.ndarray, rays2: np.ndarray) -> np.ndarray:
+    """(M, 6) entries 00, 11, 22, 01, 02, 12 of S = sum_i u_i u_i^T per match, where t . u_i
+    are the first two components of E x1 = t x (R x1) and of E^T x2 = R^T (x2 x t) (whose j-th
+    component is t . (R[:, j] x x2)): the squared denominator of the Sampson distance is
+    t^T S t."""
+    rx, ry, rz = rotated.T
+    zeros = np.zeros_like(rx)
+    directions = np.stack(
+        [
+            np.stack([zeros, rz, -ry], axis=1),
+            np.stack([-rz, zeros, rx], axis=1),
+            np.cross(rotation[:, 0], rays2),
+            np.cross(rotation[:, 1], rays2),
+        ],
+        axis=1,
+    )  # (M, 4, 3)
+    forms = np.einsum("mia,mib->mab", directions, directions)
+    return forms[:, [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
 
 
 def _raw_matches(database: ColmapDatabase, pair_id: int) -> np.ndarray:
