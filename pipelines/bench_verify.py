@@ -1,7 +1,7 @@
 """Benchmark `scnet-sfm verify` against pycolmap's geometric_verification on the same matches.
 
     python pipelines/bench_verify.py [--pairs 1000] [--memory-pairs 1000,10000] [--out DIR] \
-        [--database NAME=PATH ...]
+        [--database NAME=PATH ...] [--device cuda]
 
 Makes raw-match databases with pycolmap's synthesizer (exhaustive pairs, 30 % outlier matches),
 then, on CPU, times the ``colmap`` baseline (pycolmap's geometric_verification with the
@@ -14,6 +14,8 @@ databases of Strecha): pairs/s of COLMAP and of verify, and verify's start-up (i
 imports; the run's own time includes loading the weights). ``--ranks N`` times
 ``torchrun --nproc-per-node N`` with one thread per rank against one process with one thread,
 on the ``--pairs`` database and on each ``--database``.
+``--device cuda`` runs SC-Net on the GPU in every verify row (the network of one batch overlaps
+the CPU estimation of the previous one) and adds the GPU's peak memory; the table is the same.
 """
 
 from __future__ import annotations
@@ -39,6 +41,10 @@ from scnet_sfm.two_view import GeometryOptions
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
 
 ALL_THREADS = -1  # pycolmap's "every core", as VerifyRun's default num_threads gives verify
+
+
+def device_name(device: str) -> str:
+    return torch.cuda.get_device_name() if device == "cuda" else "the CPU"
 
 
 def images_for_pairs(pairs: int) -> int:
@@ -79,8 +85,9 @@ def preset_weights(preset: str, folder: Path) -> Path:
     return save_weights(SCNet(SCNetConfig.preset(preset)), folder / f"random-{preset}.safetensors")
 
 
-def run_method(method: str, database: Path, weights: str | None) -> dict:
-    """One timed run in this process (called in a subprocess by ``measure``)."""
+def run_method(method: str, database: Path, weights: str | None, device: str) -> dict:
+    """One timed run in this process (called in a subprocess by ``measure``); on CUDA also
+    the GPU's peak memory."""
     start = time.perf_counter()
     if method == "colmap":
         baselines.colmap_verification(database, GeometryOptions(), ALL_THREADS)
@@ -89,7 +96,7 @@ def run_method(method: str, database: Path, weights: str | None) -> dict:
         report = verify_database(
             database,
             VerifyOptions(weights=Path(weights)),
-            VerifyRun(device="cpu", backup=False, progress=False),
+            VerifyRun(device=device, backup=False, progress=False),
         )
         pairs = report.pairs_verified + report.pairs_rejected
     return {
@@ -98,7 +105,14 @@ def run_method(method: str, database: Path, weights: str | None) -> dict:
         "pairs": pairs,
         # verify runs the view-graph stage by default; its share of the time (issue 13).
         "graph_seconds": None if method == "colmap" else report.graph_seconds,
+        "peak_gpu_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
     }
+
+
+def memory_cell(result: dict) -> str:
+    """Peak RSS in MB, and the GPU's peak after a slash where the run used one."""
+    gpu = result["peak_gpu_mb"]
+    return f"{result['peak_rss_mb']:.0f}" + ("" if gpu is None else f" / {gpu:.0f}")
 
 
 def graph_share(result: dict) -> str:
@@ -107,14 +121,14 @@ def graph_share(result: dict) -> str:
     return f"{seconds:.1f} ({100 * seconds / result['seconds']:.0f} %)"
 
 
-def measure(method: str, source: Path, work: Path, weights: Path | None) -> dict:
+def measure(method: str, source: Path, work: Path, weights: Path | None, device: str) -> dict:
     target = work / f"{method}-{source.name}"
     fresh_copy(source, target)
     args = [
         sys.executable,
         __file__,
         "--case",
-        json.dumps([method, str(target), weights and str(weights)]),
+        json.dumps([method, str(target), weights and str(weights), device]),
     ]
     start = time.perf_counter()
     result = subprocess.run(args, capture_output=True, text=True, check=True)
@@ -124,7 +138,9 @@ def measure(method: str, source: Path, work: Path, weights: Path | None) -> dict
     return measured
 
 
-def real_match_rows(databases: tuple[str, ...], work: Path, weights: Path) -> list[str]:
+def real_match_rows(
+    databases: tuple[str, ...], work: Path, weights: Path, device: str
+) -> list[str]:
     """A table row per ``NAME=PATH`` raw-match database: COLMAP's and verify's pairs/s."""
     lines = [
         "| database | pairs | COLMAP pairs/s | verify (small) pairs/s | ratio to COLMAP | "
@@ -137,8 +153,8 @@ def real_match_rows(databases: tuple[str, ...], work: Path, weights: Path) -> li
         fresh_copy(Path(path), source)
         with open_read_only(source) as reader:
             pairs = len(reader.num_matches())
-        colmap = measure("colmap", source, work, None)
-        scnet = measure("scnet", source, work, weights)
+        colmap = measure("colmap", source, work, None, device)
+        scnet = measure("scnet", source, work, weights, device)
         colmap_rate, scnet_rate = pairs / colmap["seconds"], pairs / scnet["seconds"]
         lines.append(
             f"| {name} | {pairs} | {colmap_rate:.1f} | {scnet_rate:.1f} | "
@@ -212,6 +228,13 @@ def rank_rows(databases: dict[str, Path], work: Path, weights: Path, ranks: int)
     show_default=True,
     help="also time torchrun with this many ranks against one process (0: not)",
 )
+@click.option(
+    "--device",
+    type=click.Choice(["cpu", "cuda"]),
+    default="cpu",
+    show_default=True,
+    help="SC-Net's device in verify (COLMAP's verification runs on the CPU either way)",
+)
 @click.option("--case", hidden=True)
 def main(
     pairs: int,
@@ -219,33 +242,35 @@ def main(
     out: Path,
     databases: tuple[str, ...],
     ranks: int,
+    device: str,
     case: str | None,
 ) -> None:
     if case:
-        method, database, weights = json.loads(case)
-        print(json.dumps(run_method(method, Path(database), weights)))
+        method, database, weights, device = json.loads(case)
+        print(json.dumps(run_method(method, Path(database), weights, device)))
         return
     out.mkdir(parents=True, exist_ok=True)
     source = make_database(out / f"raw-{pairs}.db", pairs)
     lines = [
-        f"CPU, {torch.get_num_threads()} threads; {pairs} pairs of a synthetic scene "
-        "(400 points, 30 % outlier matches)",
+        f"SC-Net on {device_name(device)}, {torch.get_num_threads()} CPU threads; {pairs} pairs "
+        "of a synthetic scene (400 points, 30 % outlier matches); memory: peak RSS MB, and "
+        "on a GPU / its peak MB",
         "",
         "| method | seconds | pairs/s | ratio to COLMAP | peak RSS MB | view-graph stage s |",
         "|---|---|---|---|---|---|",
     ]
-    colmap = measure("colmap", source, out, None)
+    colmap = measure("colmap", source, out, None, device)
     colmap_rate = pairs / colmap["seconds"]
     lines.append(
         f"| pycolmap geometric_verification | {colmap['seconds']:.1f} | "
-        f"{colmap_rate:.1f} | 1.00 | {colmap['peak_rss_mb']:.0f} | - |"
+        f"{colmap_rate:.1f} | 1.00 | {memory_cell(colmap)} | - |"
     )
     for preset in ("small", "paper"):
-        result = measure("scnet", source, out, preset_weights(preset, out))
+        result = measure("scnet", source, out, preset_weights(preset, out), device)
         rate = result["pairs"] / result["seconds"]
         lines.append(
             f"| scnet-sfm verify ({preset}) | {result['seconds']:.1f} | {rate:.1f} | "
-            f"{rate / colmap_rate:.2f} | {result['peak_rss_mb']:.0f} | {graph_share(result)} |"
+            f"{rate / colmap_rate:.2f} | {memory_cell(result)} | {graph_share(result)} |"
         )
         click.echo(lines[-1], err=True)
     lines += [
@@ -255,14 +280,13 @@ def main(
     ]
     for size in (int(s) for s in memory_pairs.split(",")):
         database = make_database(out / f"raw-{size}.db", size, points=200)
-        result = measure("scnet", database, out, preset_weights("small", out))
+        result = measure("scnet", database, out, preset_weights("small", out), device)
         lines.append(
-            f"| {size} | {result['peak_rss_mb']:.0f} | {result['seconds']:.0f} | "
-            f"{graph_share(result)} |"
+            f"| {size} | {memory_cell(result)} | {result['seconds']:.0f} | {graph_share(result)} |"
         )
         click.echo(lines[-1], err=True)
     if databases:
-        lines += ["", *real_match_rows(databases, out, preset_weights("small", out))]
+        lines += ["", *real_match_rows(databases, out, preset_weights("small", out), device)]
     if ranks > 1:
         named = {f"synthetic {pairs}": source}
         named |= {n: Path(p) for n, _, p in (entry.partition("=") for entry in databases)}
