@@ -367,6 +367,21 @@ def test_calibration_makes_rotations_fit_to_judge(tmp_path: Path) -> None:
     assert config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
 
 
+def test_a_camera_in_too_few_pairs_keeps_the_databases_focal_length(tmp_path: Path) -> None:
+    """Calibration from few F matrices is noise: below ``min_calibration_pairs`` pairs a
+    camera keeps its guess, and its pairs are posed with it."""
+    scene = uncalibrated_scene(tmp_path / "database.db")
+    with ColmapDatabase(scene.database_path) as database:
+        pair_ids = database.verified_pair_ids()
+        stored = read_view_graph(database, pair_ids, GraphOptions(calibrate=False))
+        calibrated = read_view_graph(database, pair_ids, GraphOptions(min_calibration_pairs=45))
+        kept = read_view_graph(database, pair_ids, GraphOptions(min_calibration_pairs=46))
+    assert calibrated.cameras[1].params[0] == pytest.approx(2000, rel=0.05)  # 45 pairs: enough
+    assert kept.cameras[1].params[0] == pytest.approx(1.2 * 1024)
+    for guessed, posed in zip(stored.pairs, kept.pairs, strict=True):
+        np.testing.assert_allclose(posed.rotation, guessed.rotation, atol=1e-6)
+
+
 def test_pairs_read_from_a_database_carry_counts_and_confidences(tmp_path: Path) -> None:
     scene = uncalibrated_scene(tmp_path / "database.db")
     with ColmapDatabase(scene.database_path) as database:

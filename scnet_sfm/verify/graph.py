@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import copy
 import tempfile
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,6 +120,11 @@ class GraphOptions:
             length. COLMAP's guess (1.2 x the image size) lies above most real focal lengths,
             and started there pycolmap's calibration can stop in a minimum near it (Strecha:
             1,670 px or the guess itself against a true 1,380; started at 0.6 x, 1,345-1,387).
+        min_calibration_pairs: a camera takes its calibrated focal length only when it is in
+            at least this many verified pairs, else it keeps the database's. A photo matched
+            to one or two others leaves its focal length to the noise of as many F matrices
+            (Photo Tourism, ratio-test matches: 354 and 3,262 px from one triangle of three
+            London Bridge photos, whose rotations then failed their own triangle).
         seed: random seed of pycolmap's rotation averaging, for repeatable decisions.
     """
 
@@ -136,6 +142,7 @@ class GraphOptions:
     l1_iterations: int = 20
     calibrate: bool = True
     calibration_start: float = 0.6
+    min_calibration_pairs: int = 3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -163,6 +170,7 @@ class GraphOptions:
             "max_triangles_per_pair": self.max_triangles_per_pair,
             "max_iterations": self.max_iterations,
             "l1_iterations": self.l1_iterations,
+            "min_calibration_pairs": self.min_calibration_pairs,
         }
         for name, value in at_least_one.items():
             if value < 1:
@@ -741,7 +749,7 @@ def read_view_graph(
     guessed = ViewGraph(_graph_pairs(stored, {}, confidences or {}), database.cameras())
     if not (options.calibrate and stored):
         return guessed
-    rotations, cameras = _calibrated_rotations(database, stored, options.calibration_start)
+    rotations, cameras = _calibrated_rotations(database, stored, options)
     calibrated = ViewGraph(_graph_pairs(stored, rotations, confidences or {}), cameras)
     # Calibration from few F matrices per camera (one camera per internet photo) can end far
     # from the truth, and then the database's guess gives the better rotations: the cameras
@@ -801,38 +809,55 @@ def _stored_geometries(
 
 
 def _calibrated_rotations(
-    database: ColmapDatabase, geometries: Mapping[int, pycolmap.TwoViewGeometry], start: float
+    database: ColmapDatabase,
+    geometries: Mapping[int, pycolmap.TwoViewGeometry],
+    options: GraphOptions,
 ) -> tuple[dict[int, np.ndarray], dict[int, pycolmap.Camera]]:
     """cam2_from_cam1 rotations by pair id of the pairs posed with calibrated cameras, and
-    the cameras (the database's where calibration failed); calibration starts from ``start``
+    the cameras (the database's where calibration failed or too few pairs constrain it:
+    ``options.min_calibration_pairs``); calibration starts from ``options.calibration_start``
     x the focal length of each camera without a prior one."""
     calibration = pycolmap.ViewGraphCalibrationOptions()
     calibration.reestimate_relative_pose = False
     with tempfile.TemporaryDirectory(prefix="scnet-graph-") as folder:
         path = Path(folder) / "calibration.db"
-        _write_scratch_database(database, geometries, path, start)
+        _write_scratch_database(database, geometries, path, options.calibration_start)
         if not pycolmap.calibrate_view_graph(path, calibration):
             return {}, database.cameras()
         with pycolmap.Database.open(path) as scratch:
-            cameras = {camera.camera_id: camera for camera in scratch.read_all_cameras()}
+            calibrated = {camera.camera_id: camera for camera in scratch.read_all_cameras()}
             pair_ids, results = scratch.read_two_view_geometries()
     images = database.images()
+    support = Counter(  # pairs per camera
+        camera_id
+        for pair_id in geometries
+        for camera_id in {images[i].camera_id for i in pycolmap.pair_id_to_image_pair(pair_id)}
+    )
+    cameras = {
+        camera_id: camera
+        for camera_id, camera in calibrated.items()
+        if support[camera_id] >= options.min_calibration_pairs
+    }
+    chosen = {**database.cameras(), **cameras}
     rotations = {}
     for pair_id, result in zip(pair_ids, results, strict=True):
         image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+        camera_ids = (images[image_id1].camera_id, images[image_id2].camera_id)
         # DEGENERATE where F disagrees with the calibrated focal lengths (wide baselines, a
         # plane): its stored model, posed with the calibrated cameras, is still far closer to
         # the truth than the pose of the guessed focal. The scratch geometry holds that pose.
-        geometry = result if result.config == _CALIBRATED else geometries[pair_id]
+        # So does a pair with a camera that kept the database's focal length.
+        usable = result.config == _CALIBRATED and all(c in cameras for c in camera_ids)
+        geometry = result if usable else geometries[pair_id]
         if pycolmap.estimate_two_view_geometry_pose(
-            cameras[images[image_id1].camera_id],
+            chosen[camera_ids[0]],
             database.keypoints(image_id1),
-            cameras[images[image_id2].camera_id],
+            chosen[camera_ids[1]],
             database.keypoints(image_id2),
             geometry,
         ):
             rotations[pair_id] = geometry.cam2_from_cam1.rotation.matrix()
-    return rotations, {**database.cameras(), **cameras}
+    return rotations, chosen
 
 
 def _write_scratch_database(
