@@ -163,8 +163,8 @@ def masked_fill_keys(scores: torch.Tensor, key_mask: torch.Tensor | None) -> tor
 
 def masked_instance_norm(x: torch.Tensor, mask: torch.Tensor | None, eps: float = 1e-5):
     """Context normalization over correspondences (OANet), ignoring padding. x [B, N, C]."""
-    # Spelled out rather than Tensor.var: on a CPU, var over dim 1 of [1, 4000, 128] took 4 ms
-    # against 0.6 ms for these elementwise passes, a fifth of a forward pass (docs/performance.md).
+    # Spelled out rather than Tensor.var, which is several times slower over dim 1 on a CPU
+    # (docs/performance.md).
     if mask is None:
         centred = x - x.mean(dim=1, keepdim=True)
         var = (centred * centred).mean(dim=1, keepdim=True)

@@ -123,8 +123,7 @@ class GraphOptions:
         min_calibration_pairs: a camera takes its calibrated focal length only when it is in
             at least this many verified pairs, else it keeps the database's. A photo matched
             to one or two others leaves its focal length to the noise of as many F matrices
-            (Photo Tourism, ratio-test matches: 354 and 3,262 px from one triangle of three
-            London Bridge photos, whose rotations then failed their own triangle).
+            (docs/verification.md).
         seed: random seed of pycolmap's rotation averaging, for repeatable decisions.
     """
 
@@ -1010,7 +1009,7 @@ def _sampson(translations: np.ndarray, normals: np.ndarray, forms: np.ndarray) -
     """(M, T) squared Sampson distance of each match to E = [t]x R for each of the (T, 3)
     ``translations``: (t . normal)^2 / t^T S t, with the (M, 3) ``normals`` and the (M, 6)
     quadratic ``forms`` of :func:`_sampson_forms`. Two matrix products score every candidate
-    at once (elementwise terms per candidate took 70 s of 100 on 1,447 rejected pairs)."""
+    at once, where elementwise terms per candidate dominated the stage (docs/performance.md)."""
     tx, ty, tz = translations.T
     monomials = np.stack([tx * tx, ty * ty, tz * tz, 2 * tx * ty, 2 * tx * tz, 2 * ty * tz])
     residuals = normals @ translations.T
