@@ -42,6 +42,7 @@ import json
 import math
 import multiprocessing
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from itertools import combinations
 from pathlib import Path
@@ -694,10 +695,20 @@ def render_records(
         finally:
             _WORKER.clear()
         return
-    context = multiprocessing.get_context("spawn")  # no forked copies of torch or pycolmap state
-    with context.Pool(workers, initializer=_init_worker, initargs=(options,)) as pool:
-        for records in pool.imap(_worker_scene, tasks, chunksize=2):
+    # Spawned, not forked: no copies of torch or pycolmap state. An executor rather than a
+    # multiprocessing.Pool: a worker that dies makes it raise BrokenProcessPool, where a Pool
+    # waited for the lost task forever (seen once in the test suite).
+    executor = ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(options,),
+    )
+    try:
+        for records in executor.map(_worker_scene, tasks, chunksize=2):
             yield from records
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)
 
 
 def rendered_generator_description(scenes: range, options: RenderOptions, seed: int) -> str:
