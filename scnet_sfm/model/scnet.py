@@ -244,13 +244,12 @@ class PositionAwareAttention(nn.Module):
         q = self.split_heads(self.query(queries))
         k = self.split_heads(self.key(keys))
         v = self.split_heads(self.value(keys))
-        heads = self.num_heads
         # The [B, H, Q, N] tensors dominate: scales go on the per-head scalars and on q, and
         # the product with K is added to the position term inside one batched GEMM.
         position = F.leaky_relu(
             torch.addcmul(
                 self.beta[None, :, None, None],
-                (self.alpha / math.sqrt(heads * self.head_dim))[None, :, None, None],
+                (self.alpha / math.sqrt(self.num_heads * self.head_dim))[None, :, None, None],
                 correlation[:, None],
             ),
             negative_slope=0.2,

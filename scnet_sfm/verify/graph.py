@@ -827,16 +827,7 @@ def _calibrated_rotations(
             calibrated = {camera.camera_id: camera for camera in scratch.read_all_cameras()}
             pair_ids, results = scratch.read_two_view_geometries()
     images = database.images()
-    support = Counter(  # pairs per camera
-        camera_id
-        for pair_id in geometries
-        for camera_id in {images[i].camera_id for i in pycolmap.pair_id_to_image_pair(pair_id)}
-    )
-    cameras = {
-        camera_id: camera
-        for camera_id, camera in calibrated.items()
-        if support[camera_id] >= options.min_calibration_pairs
-    }
+    cameras = _constrained(calibrated, geometries, images, options.min_calibration_pairs)
     chosen = {**database.cameras(), **cameras}
     rotations = {}
     for pair_id, result in zip(pair_ids, results, strict=True):
@@ -857,6 +848,25 @@ def _calibrated_rotations(
         ):
             rotations[pair_id] = geometry.cam2_from_cam1.rotation.matrix()
     return rotations, chosen
+
+
+def _constrained(
+    calibrated: Mapping[int, pycolmap.Camera],
+    geometries: Mapping[int, pycolmap.TwoViewGeometry],
+    images: Mapping[int, pycolmap.Image],
+    min_pairs: int,
+) -> dict[int, pycolmap.Camera]:
+    """The calibrated cameras, by camera id, that are in at least ``min_pairs`` of the pairs."""
+    support = Counter(
+        camera_id
+        for pair_id in geometries
+        for camera_id in {images[i].camera_id for i in pycolmap.pair_id_to_image_pair(pair_id)}
+    )
+    return {
+        camera_id: camera
+        for camera_id, camera in calibrated.items()
+        if support[camera_id] >= min_pairs
+    }
 
 
 def _write_scratch_database(
@@ -992,17 +1002,18 @@ def _agreeing_with_rotation(
     translations = translations[norms > 1e-12] / norms[norms > 1e-12, None]
     if not len(translations):
         return best
-    # Scoring 2,000 candidates on every match took 0.26 s a pair on real matches. Score them
-    # on a random subset first, then only the most promising on every match: the right
-    # translation explains its share of the subset and stays among them.
+    # Scoring every candidate on every match cost most of the stage on real matches
+    # (docs/performance.md). Score them on a random subset first, then only the most promising
+    # on every match: the right translation explains its share of the subset and stays among
+    # them.
     subset = rng.choice(usable, size=min(len(usable), _PRESCORED_MATCHES), replace=False)
     prescores = (_sampson(translations, normals[subset], forms[subset]) < squared).sum(axis=0)
     promising = translations[np.argsort(-prescores, kind="stable")[:_FULLY_SCORED]]
-    counts = (_sampson(promising, normals, forms) < squared).sum(axis=0)
+    explained = _sampson(promising, normals, forms) < squared  # (M, candidates)
+    counts = explained.sum(axis=0)
     if counts.max() == 0:
         return best
-    translation = promising[np.argmax(counts)]  # the first of the largest sets
-    return finite & (_sampson(translation[None], normals, forms)[:, 0] < squared)
+    return finite & explained[:, np.argmax(counts)]  # the first of the largest sets
 
 
 def _sampson(translations: np.ndarray, normals: np.ndarray, forms: np.ndarray) -> np.ndarray:
