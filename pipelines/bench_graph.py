@@ -3,19 +3,23 @@ view-graph stage, on repeated-structure and mixed-landmark scenes, mapped with b
 
     nice python pipelines/bench_graph.py --work /tmp/bench_graph --rendered-seeds 0,1,2 \
         --phototourism PHOTOS_DIR --strecha STRECHA_DIR \
+        --pseudo sacre_coeur=SACRE_COEUR_DIR --pseudo-one-camera freiburg=FRAMES_DIR \
         --output outputs/bench_graph.md --docs docs/benchmarks.md
 
 Scenes: ``--rendered-seeds`` doppelganger scenes rendered under ``--work``
 (``scnet_sfm.data.doppelganger``), the Photo Tourism mix ``--phototourism`` (a folder of photos;
 the landmark of a photo is its name before the first ``_<digits>`` part, and cross-landmark
-pairs are wrong), and every Strecha scene (images/ + gt.json) under ``--strecha`` (every pair
-true). The library (``scnet_sfm.graph_benchmark``) makes and caches the raw databases (ratio
-test and MNN), verifies a fresh copy of each with every method (``colmap``, ``scnet``,
-``scnet+graph``, ``colmap+graph``), counts wrong and true pairs, evaluates pose AUC@5 and maps
-each verified database with both pycolmap mappers. Each (scene, matching, method) result is
-cached under ``<work>/results/``: a re-run after a kill only does what is missing
-(``--fresh`` recomputes). Outputs: the table on stdout and in ``--output``, the ``bench_graph``
-section of ``--docs``, every figure in ``<work>/results.json``.
+pairs are wrong), every Strecha scene (images/ + gt.json) under ``--strecha`` (every pair
+true), and photo collections without ground truth (``--pseudo NAME=FOLDER``, one camera per
+photo; ``--pseudo-one-camera NAME=FOLDER`` for the frames of one camera) labelled by COLMAP's
+own model of them (``graph_benchmark.pseudo_scene``: pairs sharing 15 points are true, poses
+are the model's). The library (``scnet_sfm.graph_benchmark``) makes and caches the raw
+databases (ratio test and MNN), verifies a fresh copy of each with every method (``colmap``,
+``scnet``, ``scnet+graph``, ``colmap+graph``), counts wrong and true pairs, evaluates pose
+AUC@5 and maps each verified database with both pycolmap mappers. Each (scene, matching,
+method) result is cached under ``<work>/results/``: a re-run after a kill only does what is
+missing (``--fresh`` recomputes). Outputs: the table on stdout and in ``--output``, the
+``bench_graph`` section of ``--docs``, every figure in ``<work>/results.json``.
 """
 
 import time
@@ -29,6 +33,7 @@ from scnet_sfm import baselines
 from scnet_sfm import graph_benchmark as gb
 from scnet_sfm.device import DEVICES, resolve_device
 from scnet_sfm.errors import ScnetError
+from scnet_sfm.extract import ExtractionOptions
 from scnet_sfm.model.weights import default_weights_path
 from scnet_sfm.reconstruct import MAPPERS
 from scnet_sfm.two_view import GeometryOptions
@@ -42,6 +47,14 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
         return [int(s) for value in values for s in value.replace(",", " ").split()]
     except ValueError as error:
         raise click.BadParameter(f"seeds must be integers: {error}") from None
+
+
+def parse_named_folder(value: str) -> tuple[str, Path]:
+    """``NAME=FOLDER`` of an existing folder."""
+    name, separator, folder = value.partition("=")
+    if not (separator and name and Path(folder).is_dir()):
+        raise click.BadParameter(f"expected NAME=FOLDER of an existing folder, got {value!r}")
+    return name, Path(folder)
 
 
 @click.command()
@@ -66,6 +79,20 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
     "--strecha",
     type=click.Path(file_okay=False, exists=True, path_type=Path),
     help="folder of Strecha scenes (images/ + gt.json each)",
+)
+@click.option(
+    "--pseudo",
+    "pseudo",
+    multiple=True,
+    metavar="NAME=FOLDER",
+    help="photos labelled by COLMAP's own model of them, one camera per photo",
+)
+@click.option(
+    "--pseudo-one-camera",
+    "pseudo_one_camera",
+    multiple=True,
+    metavar="NAME=FOLDER",
+    help="likewise, frames of one camera",
 )
 @click.option(
     "--max-image-size",
@@ -95,8 +122,8 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
     help=f"also replace the {SECTION} section of this page (docs/benchmarks.md)",
 )
 def main(
-    work, seeds, phototourism, strecha, max_image_size, matchings, methods, mappers,
-    weights, device, threads, seed, fresh, report_only, output, docs,
+    work, seeds, phototourism, strecha, pseudo, pseudo_one_camera, max_image_size, matchings,
+    methods, mappers, weights, device, threads, seed, fresh, report_only, output, docs,
 ) -> None:  # fmt: skip
     """Benchmark the view-graph stage on every scene given."""
     options = gb.BenchOptions(
@@ -119,8 +146,21 @@ def main(
             scenes.append(gb.phototourism_scene(phototourism, max_image_size, threads))
         if strecha is not None:
             scenes += gb.strecha_scenes(strecha, threads)
+        for values, one_camera in ((pseudo, False), (pseudo_one_camera, True)):
+            extraction = ExtractionOptions(
+                max_image_size=max_image_size,
+                single_camera=one_camera,
+                device="cpu",
+                num_threads=threads,
+            )
+            scenes += [
+                gb.pseudo_scene(name, folder, options, extraction)
+                for name, folder in map(parse_named_folder, values)
+            ]
         if not scenes:
-            raise click.UsageError("no scene: give --rendered-seeds, --phototourism or --strecha")
+            raise click.UsageError(
+                "no scene: give --rendered-seeds, --phototourism, --strecha or --pseudo"
+            )
         results = gb.run_benchmark(
             scenes, options, lambda line: click.echo(line, err=True), compute=not report_only
         )
@@ -134,9 +174,10 @@ def main(
         f"graph stage source {', '.join(gb.graph_sources(results)) or '-'} (hashes of "
         "verify/graph.py + verify/__init__.py). "
         "wrong = verified pairs with inlier precision < 0.5 "
-        "(rendered, Strecha) or across landmarks (Photo Tourism); true kept = verified true "
-        "pairs (renderer's pairs.json, every Strecha pair, same-landmark photos) that are not "
-        "wrong; both against COLMAP's on the same raw matches. graph cut = pairs the view-graph "
+        "(rendered, Strecha, pseudo) or across landmarks (Photo Tourism); true kept = verified "
+        "true pairs (renderer's pairs.json, every Strecha pair, same-landmark photos, pairs "
+        "sharing 15 points in COLMAP's model of a pseudo scene) that are not wrong; both against "
+        "COLMAP's on the same raw matches. graph cut = pairs the view-graph "
         "stage rejected. reg = registered images of the largest model; err = camera-centre "
         "error median / max after Sim(3) alignment, in ground-truth units."
     )

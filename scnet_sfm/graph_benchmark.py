@@ -2,7 +2,8 @@
 the mappers make of it, for COLMAP, pairwise scnet-sfm and both with the graph stage.
 
 ``pipelines/bench_graph.py`` is a thin driver over this module. Per scene
-(:class:`BenchScene`: a rendered doppelganger scene, the Photo Tourism mix, a Strecha scene),
+(:class:`BenchScene`: a rendered doppelganger scene, the Photo Tourism mix, a Strecha scene,
+a photo collection labelled by COLMAP's own model of it),
 :func:`raw_databases` makes and caches the raw matches (``ratio``: COLMAP's ratio test and
 cross check; ``mnn``: mutual nearest neighbours). Each raw database is verified by every method
 of :data:`METHODS` on a fresh copy:
@@ -16,10 +17,11 @@ of :data:`METHODS` on a fresh copy:
 Figures (:class:`MethodResult`), pair labels by scene kind:
 
 - wrong pairs: verified pairs whose inlier precision against the ground truth is below
-  ``EvaluateOptions.bad_precision`` (evaluate's bad-pair rule; rendered and Strecha scenes),
-  or verified pairs of two different landmarks (Photo Tourism, :func:`landmark_of`);
+  ``EvaluateOptions.bad_precision`` (evaluate's bad-pair rule; rendered, Strecha and pseudo
+  scenes), or verified pairs of two different landmarks (Photo Tourism, :func:`landmark_of`);
 - true pairs kept: verified pairs that are true (the renderer's ``pairs.json``; every Strecha
-  pair; same-landmark Photo Tourism pairs) and not wrong;
+  pair; same-landmark Photo Tourism pairs; pairs of a pseudo scene that share points in its
+  model, :func:`pseudo_scene`) and not wrong;
 - both are shown against COLMAP's on the same raw database (:func:`results_table`);
 - pose AUC@5 where there is ground truth, the graph stage's seconds, and per mapper
   (incremental and global) the registered images of the largest model and, with ground truth,
@@ -40,7 +42,8 @@ import re
 import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from itertools import combinations
 from pathlib import Path
 
 from . import baselines, colmap
@@ -49,13 +52,13 @@ from . import verify as verify_package
 from .errors import ConfigError, ScnetError
 from .extract import ExtractionOptions, extract_features
 from .match import MatchingOptions
-from .reconstruct import MAPPERS, ReconstructOptions
+from .reconstruct import MAPPERS, ReconstructOptions, reconstruct
 from .two_view import GeometryOptions
 from .verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
 from .verify import graph as graph_module
 from .verify.graph import GraphOptions
 
-KINDS = ("rendered", "phototourism", "strecha")
+KINDS = ("rendered", "phototourism", "strecha", "pseudo")
 MATCHINGS = ("ratio", "mnn")
 METHODS = ("colmap", "scnet", "scnet+graph", "colmap+graph")
 _LANDMARK = re.compile(r"^(.+?)_\d+(?:_|$)")
@@ -81,7 +84,8 @@ class BenchScene:
         name: unique name (the cache folders are named after it).
         kind: one of :data:`KINDS`; says how pairs are labelled.
         image_dir: the images.
-        gt_path: gt.json (rendered, Strecha); None for Photo Tourism.
+        gt_path: gt.json (rendered, Strecha) or a COLMAP model folder (pseudo); None for
+            Photo Tourism.
         true_pairs: the image-name pairs that truly overlap (sorted tuples); None: every pair
             is true (Strecha) or the landmarks say (Photo Tourism).
         extraction: SIFT extraction settings.
@@ -98,7 +102,7 @@ class BenchScene:
         if self.kind not in KINDS:
             raise ConfigError(f"scene kind must be one of {KINDS}, got {self.kind!r}")
         if self.kind != "phototourism" and self.gt_path is None:
-            raise ConfigError(f"a {self.kind} scene needs gt.json")
+            raise ConfigError(f"a {self.kind} scene needs gt.json or a ground-truth model")
 
     def is_true_pair(self, name1: str, name2: str) -> bool:
         if self.kind == "phototourism":
@@ -154,6 +158,47 @@ def strecha_scenes(root: Path, num_threads: int = -1) -> list[BenchScene]:
         BenchScene(p.name, "strecha", p / "images", p / "gt.json", extraction=extraction)
         for p in folders
     ]
+
+
+def pseudo_scene(
+    name: str, image_dir: Path, options: BenchOptions, extraction: ExtractionOptions
+) -> BenchScene:
+    """A scene whose ground truth is COLMAP's own reconstruction of it (pseudo ground truth):
+    COLMAP's verification of its ratio-test matches and the incremental mapper's largest model,
+    built once into ``<work>/scenes/<name>/pseudo-gt``. A pair is true when the model's two
+    images share at least ``EvaluateOptions.min_overlap`` 3D points; images the model did not
+    register are left out of every figure. The labels lean towards COLMAP's ratio-test
+    verification, which made them."""
+    model = options.work / "scenes" / name / "pseudo-gt"
+    scene = BenchScene(name, "pseudo", Path(image_dir), model, extraction=extraction)
+    if not model.is_dir():
+        _build_pseudo_ground_truth(scene, options)
+    return replace(scene, true_pairs=overlapping_pairs(ev.load_ground_truth(model)))
+
+
+def _build_pseudo_ground_truth(scene: BenchScene, options: BenchOptions) -> None:
+    raw = raw_databases(scene, replace(options, matchings=("ratio",)))["ratio"]
+    partial = scene.gt_path.with_name(f"{scene.gt_path.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    database = partial / "colmap.db"
+    colmap.fresh_copy(raw, database)
+    baselines.colmap_verification(database, options.geometry, options.num_threads)
+    mapping = ReconstructOptions(mapper="incremental", num_threads=options.num_threads)
+    report = reconstruct(database, scene.image_dir, partial / "models", mapping, progress=False)
+    largest = max(report.models, key=lambda model: model.registered_images)
+    Path(largest.path).replace(scene.gt_path)
+    shutil.rmtree(partial)
+
+
+def overlapping_pairs(gt: ev.GroundTruth) -> frozenset[tuple[str, str]]:
+    """Image-name pairs (sorted) whose views share at least ``min_overlap`` 3D points."""
+    min_overlap = ev.EvaluateOptions().min_overlap
+    return frozenset(
+        (a, b)
+        for a, b in combinations(sorted(gt.views), 2)
+        if (gt.shared_points(a, b) or 0) >= min_overlap
+    )
 
 
 @dataclass(frozen=True)
@@ -650,7 +695,9 @@ __all__ = [
     "failures",
     "graph_sources",
     "landmark_of",
+    "overlapping_pairs",
     "phototourism_scene",
+    "pseudo_scene",
     "raw_databases",
     "read_cached",
     "rendered_scene",

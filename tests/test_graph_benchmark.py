@@ -8,11 +8,13 @@ import math
 from pathlib import Path
 
 import pytest
+from conftest import NUM_IMAGES, synthesize_image_set
 
 from scnet_sfm import evaluate as ev
 from scnet_sfm import graph_benchmark as gb
 from scnet_sfm.data.doppelganger import SceneOptions
 from scnet_sfm.errors import ConfigError
+from scnet_sfm.extract import ExtractionOptions
 from scnet_sfm.two_view import GeometryOptions
 
 
@@ -255,3 +257,45 @@ def test_a_database_that_cannot_be_mapped_is_a_result(small_run) -> None:
     colmap.fresh_copy(raw, copy)
     mapping = gb.map_database(copy, scene, "global", None, 2)
     assert mapping.registered == 0 and mapping.failure
+
+
+def test_pseudo_ground_truth_pairs_are_those_sharing_enough_points() -> None:
+    import pycolmap
+
+    def view(points: range) -> ev.GroundTruthView:
+        return ev.GroundTruthView(pycolmap.Camera(), pycolmap.Rigid3d(), frozenset(points))
+
+    minimum = ev.EvaluateOptions().min_overlap
+    gt = ev.GroundTruth(
+        {"a": view(range(100)), "b": view(range(100 - minimum, 200)), "c": view(range(115, 300))},
+        (),
+    )
+    # a-b share exactly the minimum; a-c nothing; b-c 85 points.
+    assert gb.overlapping_pairs(gt) == {("a", "b"), ("b", "c")}
+
+
+def test_a_pseudo_scene_is_labelled_by_colmaps_own_model(
+    tmp_path: Path, tiny_weights: Path, monkeypatch
+) -> None:
+    images = tmp_path / "scene" / "images"
+    synthesize_image_set(images)
+    options = gb.BenchOptions(
+        tmp_path / "work", tiny_weights, "cpu", 2, GeometryOptions(random_seed=0),
+        matchings=("ratio",), methods=("colmap",), mappers=(),
+    )  # fmt: skip
+    extraction = ExtractionOptions(single_camera=True, device="cpu", num_threads=2)
+    scene = gb.pseudo_scene("synthetic", images, options, extraction)
+    assert scene.kind == "pseudo" and scene.gt_path.is_dir()
+    assert not scene.gt_path.with_name("pseudo-gt.partial").exists()
+    gt = ev.load_ground_truth(scene.gt_path)
+    assert len(gt.views) == NUM_IMAGES and scene.true_pairs
+    for name1, name2 in scene.true_pairs:
+        assert gt.shared_points(name1, name2) >= ev.EvaluateOptions().min_overlap
+        assert scene.is_true_pair(name2, name1)
+    # Built once: a second scene reads the model.
+    monkeypatch.setattr(gb, "_build_pseudo_ground_truth", pytest.fail)
+    assert gb.pseudo_scene("synthetic", images, options, extraction) == scene
+    # COLMAP's verification against its own model: every pair the model calls true is kept.
+    (row,) = gb.run_scene(scene, options)
+    assert row.kind == "pseudo" and row.auc5 is not None
+    assert row.counts.true_kept == len(scene.true_pairs)

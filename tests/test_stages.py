@@ -14,7 +14,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import rrd_entities, rrd_rows
+from conftest import CAMERA_PARAMS, NUM_IMAGES, rrd_entities, rrd_rows, synthesize_image_set
 
 from scnet_sfm import match, pipeline, stages
 from scnet_sfm import reconstruct as reconstruct_stage
@@ -28,40 +28,12 @@ from scnet_sfm.pipeline import RunOptions, run
 from scnet_sfm.reconstruct import ReconstructOptions, reconstruct
 from scnet_sfm.verify import VerifyOptions, VerifyRun
 
-NUM_IMAGES = 6
-# The synthetic camera: 640 x 480 SIMPLE_RADIAL without distortion.
-CAMERA_PARAMS = (1500.0, 320.0, 240.0, 0.0)
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "run"
 
 
 @pytest.fixture(autouse=True)
 def _no_rerun_analytics(monkeypatch):
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
-
-
-def synthesize_image_set(folder: Path) -> pycolmap.Reconstruction:
-    """Render NUM_IMAGES images of a synthetic scene (pycolmap's synthesizer) into ``folder``.
-
-    Few, spread out points with small patches keep the rendered features apart, so SIFT
-    finds and matches them (dense patches overlap and give almost no matches).
-    """
-    pycolmap.set_random_seed(0)
-    options = pycolmap.SyntheticDatasetOptions()
-    options.num_rigs = 1
-    options.num_cameras_per_rig = 1
-    options.num_frames_per_rig = NUM_IMAGES
-    options.num_points3D = 150
-    options.num_points2D_without_point3D = 0
-    options.camera_width, options.camera_height = 640, 480
-    options.camera_params = list(CAMERA_PARAMS)
-    folder.mkdir(parents=True)
-    # The scene database is only the synthesizer's output: the tests extract their own.
-    with pycolmap.Database.open(folder.parent / "scene.db") as database:
-        truth = pycolmap.synthesize_dataset(options, database)
-    image_options = pycolmap.SyntheticImageOptions()
-    image_options.feature_patch_radius = 8
-    pycolmap.synthesize_images(image_options, truth, folder)
-    return truth
 
 
 @pytest.fixture(scope="module")
