@@ -16,16 +16,20 @@ from scipy.spatial.transform import Rotation
 from scnet_sfm.colmap import ColmapDatabase
 from scnet_sfm.epipolar import sampson_error
 from scnet_sfm.errors import ConfigError, GeometryError
-from scnet_sfm.two_view import estimate_geometry
+from scnet_sfm.two_view import GeometryOptions, estimate_geometry
 from scnet_sfm.verify.graph import (
+    AGREEING,
     BRIDGE,
     CONSISTENT,
     LOOSE,
     ROTATION,
+    GraphDecision,
     GraphOptions,
     GraphPair,
+    GraphVerdict,
     _sampson,
     _sampson_forms,
+    keep_agreeing_pairs,
     read_view_graph,
     reject_inconsistent_pairs,
 )
@@ -380,6 +384,33 @@ def test_a_camera_in_too_few_pairs_keeps_the_databases_focal_length(tmp_path: Pa
     assert kept.cameras[1].params[0] == pytest.approx(1.2 * 1024)
     for guessed, posed in zip(stored.pairs, kept.pairs, strict=True):
         np.testing.assert_allclose(posed.rotation, guessed.rotation, atol=1e-6)
+
+
+def test_a_rejected_pair_whose_inliers_fit_the_graphs_rotation_is_kept(tmp_path: Path) -> None:
+    """A pair's pose can be wrong while its matches are right (little parallax, one plane):
+    it stays when its own inliers fit the rotation the graph predicts, and goes when they
+    fit only a rotation the graph does not predict."""
+    scene = uncalibrated_scene(tmp_path / "database.db")
+    truth = scene.world_to_camera
+    with ColmapDatabase(scene.database_path) as database:
+        graph = read_view_graph(database, database.verified_pair_ids())
+        pair_id = pycolmap.image_pair_to_pair_id(1, 2)
+        true_rotation = truth[1] @ truth[0].T
+
+        def verdict(averaged: np.ndarray | None, kept: bool = False) -> GraphVerdict:
+            reason = CONSISTENT if kept else ROTATION
+            return GraphVerdict(pair_id, kept, reason, 3, 0.9, 40.0, averaged)
+
+        def decided(*verdicts: GraphVerdict) -> list[tuple[bool, str]]:
+            decision = keep_agreeing_pairs(
+                database, graph, GraphDecision(verdicts), GeometryOptions(), 0.8
+            )
+            return [(v.kept, v.reason) for v in decision.verdicts]
+
+        assert decided(verdict(true_rotation)) == [(True, AGREEING)]
+        assert decided(verdict(about_z(20) @ true_rotation)) == [(False, ROTATION)]
+        assert decided(verdict(None)) == [(False, ROTATION)]  # no averaging reached it
+        assert decided(verdict(about_z(20), kept=True)) == [(True, CONSISTENT)]
 
 
 def test_pairs_read_from_a_database_carry_counts_and_confidences(tmp_path: Path) -> None:

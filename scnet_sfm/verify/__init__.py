@@ -61,6 +61,7 @@ from .decide import decide, has_scores
 from .graph import (
     GraphDecision,
     GraphOptions,
+    keep_agreeing_pairs,
     read_view_graph,
     reject_inconsistent_pairs,
     reverify_rejected,
@@ -528,7 +529,13 @@ def check_view_graph(
     start = time.perf_counter()
     with quiet_colmap():
         graph = read_view_graph(db, db.verified_pair_ids(), options.graph)
-        decision = reject_inconsistent_pairs(graph.pairs, options.graph)
+        decision = keep_agreeing_pairs(
+            db,
+            graph,
+            reject_inconsistent_pairs(graph.pairs, options.graph),
+            options.geometry,
+            options.graph.min_agreeing_share,
+        )
         recovered = reverify_rejected(
             db, graph, decision, options.geometry, options.max_chance_probability
         )

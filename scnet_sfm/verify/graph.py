@@ -37,6 +37,11 @@ functions, used in this order:
   3. The beliefs may be wrong, so averaging also starts from all pairs, and the outcome that
      keeps more pair weight wins.
 
+  A pair is off the averaged rotations when it is wrong, and also when its matches are right
+  but its pose is not (little parallax, most matches on one plane: pycolmap's F or H then
+  fits several motions). :func:`keep_agreeing_pairs` tells them apart from the database: the
+  inliers of the second kind still fit the predicted rotation with one translation.
+
   A pair on no cycle of the kept pairs (a bridge) cannot disagree with any rotations and is
   kept, unless its belief is below one half: then nothing is left that could confirm it.
 
@@ -59,7 +64,7 @@ import copy
 import tempfile
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +82,7 @@ CONSISTENT = "consistent"  # kept: on a cycle of kept pairs and agrees with the 
 BRIDGE = "bridge"  # kept: on no cycle of kept pairs, so no rotation can contradict it
 UNJUDGED = "unjudged"  # kept: rotation averaging failed on its component
 LOOSE = "loose"  # kept: its triangles confirm it, but it is off the averaged rotations
+AGREEING = "agreeing"  # kept: its rotation is off, but its inliers fit the averaged rotations
 ROTATION = "rotation"  # rejected: disagrees with the averaged rotations
 UNSUPPORTED = "unsupported"  # rejected: its triangles contradict it, no kept cycle confirms it
 
@@ -124,6 +130,11 @@ class GraphOptions:
             at least this many verified pairs, else it keeps the database's. A photo matched
             to one or two others leaves its focal length to the noise of as many F matrices
             (docs/verification.md).
+        min_agreeing_share: a pair whose rotation disagrees with the averaged rotations is
+            kept when at least this share of its own inliers fits them with one translation
+            (:func:`keep_agreeing_pairs`): its matches are right and only its pairwise pose is
+            not (little parallax, a plane). docs/verification.md measures the share on true
+            and wrong pairs.
         seed: random seed of pycolmap's rotation averaging, for repeatable decisions.
     """
 
@@ -142,6 +153,7 @@ class GraphOptions:
     calibrate: bool = True
     calibration_start: float = 0.6
     min_calibration_pairs: int = 3
+    min_agreeing_share: float = 0.8
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -161,6 +173,7 @@ class GraphOptions:
             "correlated_wrong_share": self.correlated_wrong_share,
             "prior_right": self.prior_right,
             "confirmed_belief": self.confirmed_belief,
+            "min_agreeing_share": self.min_agreeing_share,
         }
         for name, value in open_unit.items():
             if not 0 < value < 1:
@@ -906,6 +919,41 @@ _PRESCORED_MATCHES = 256  # matches every candidate translation is first scored 
 _FULLY_SCORED = 32  # candidates with the best such scores, then scored on every match
 
 
+def keep_agreeing_pairs(
+    database: ColmapDatabase,
+    graph: ViewGraph,
+    decision: GraphDecision,
+    geometry: GeometryOptions,
+    min_share: float,
+) -> GraphDecision:
+    """The decision with the rejected pairs kept whose own inliers fit the averaged rotations.
+
+    A pair is rejected when its relative rotation disagrees with the graph's. Where the pair's
+    matches are right but its pose is not (little parallax, most matches on one plane: an F or
+    H that several motions explain), at least ``min_share`` of its inliers still fit the
+    rotation the graph predicts for one translation, in the calibrated cameras, while the
+    inliers of a wrong pair fit it no better than chance allows. Such a pair keeps its
+    geometry (``AGREEING``); the mappers estimate poses of their own from its inliers.
+    """
+    verdicts = []
+    for verdict in decision.verdicts:
+        if not verdict.kept and verdict.averaged_rotation is not None:
+            share = _inlier_share_agreeing(database, graph, verdict, geometry)
+            if share >= min_share:
+                verdict = replace(verdict, kept=True, reason=AGREEING)
+        verdicts.append(verdict)
+    return replace(decision, verdicts=tuple(verdicts))
+
+
+def _inlier_share_agreeing(
+    database: ColmapDatabase, graph: ViewGraph, verdict: GraphVerdict, geometry: GeometryOptions
+) -> float:
+    image_id1, image_id2 = pycolmap.pair_id_to_image_pair(verdict.pair_id)
+    inliers = database.geometry(image_id1, image_id2).inlier_matches
+    rays1, rays2, threshold = _matched_rays(database, graph, verdict.pair_id, inliers, geometry)
+    return float(_agreeing_with_rotation(rays1, rays2, verdict.averaged_rotation, threshold).mean())
+
+
 def reverify_rejected(
     database: ColmapDatabase,
     graph: ViewGraph,
@@ -955,14 +1003,7 @@ def _minority_geometry(
     """pycolmap's geometry of the raw matches that agree with the graph's rotation, or None."""
     image_id1, image_id2 = pycolmap.pair_id_to_image_pair(verdict.pair_id)
     matches = _raw_matches(database, verdict.pair_id)
-    points1, points2 = database.keypoints(image_id1), database.keypoints(image_id2)
-    camera1, camera2 = _cameras_of(database, graph.cameras, image_id1, image_id2)
-    rays1 = _rays(camera1, points1[matches[:, 0]])
-    rays2 = _rays(camera2, points2[matches[:, 1]])
-    # A pixel threshold in normalized units, through the smaller focal length (the stricter).
-    threshold = geometry.max_error_px / min(
-        camera1.mean_focal_length(), camera2.mean_focal_length()
-    )
+    rays1, rays2, threshold = _matched_rays(database, graph, verdict.pair_id, matches, geometry)
     agree = _agreeing_with_rotation(rays1, rays2, verdict.averaged_rotation, threshold)
     if agree.sum() < geometry.min_num_inliers:
         return None
@@ -970,13 +1011,30 @@ def _minority_geometry(
     images = database.images()
     result = estimate_geometry(
         database_cameras[images[image_id1].camera_id],
-        points1,
+        database.keypoints(image_id1),
         database_cameras[images[image_id2].camera_id],
-        points2,
+        database.keypoints(image_id2),
         matches[agree],
         geometry,
     )
     return result if is_verified(result, geometry) else None
+
+
+def _matched_rays(
+    database: ColmapDatabase,
+    graph: ViewGraph,
+    pair_id: int,
+    matches: np.ndarray,
+    geometry: GeometryOptions,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rays (M, 3) of both images' matched keypoints in the graph's cameras, and the pixel
+    threshold in normalized units, through the smaller focal length (the stricter)."""
+    image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+    camera1, camera2 = _cameras_of(database, graph.cameras, image_id1, image_id2)
+    rays1 = _rays(camera1, database.keypoints(image_id1)[matches[:, 0]])
+    rays2 = _rays(camera2, database.keypoints(image_id2)[matches[:, 1]])
+    focal = min(camera1.mean_focal_length(), camera2.mean_focal_length())
+    return rays1, rays2, geometry.max_error_px / focal
 
 
 def _agreeing_with_rotation(
