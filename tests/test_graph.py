@@ -386,6 +386,34 @@ def test_a_camera_in_too_few_pairs_keeps_the_databases_focal_length(tmp_path: Pa
         np.testing.assert_allclose(posed.rotation, guessed.rotation, atol=1e-6)
 
 
+def test_the_guess_is_kept_only_where_calibration_failed_outright(tmp_path, monkeypatch) -> None:
+    """Calibrated rotations are used unless their triangles close far worse than the
+    guessed ones: a calibration whose rotations are noise falls back to the database's
+    cameras, one a few degrees noisier does not."""
+    import scnet_sfm.verify.graph as graph_module
+
+    scene = uncalibrated_scene(tmp_path / "database.db")
+    calibrate = graph_module._calibrated_rotations
+    rng = np.random.default_rng(0)
+
+    def spoilt(noise_deg: float):
+        def calibrated_rotations(database, geometries, options):
+            rotations, cameras = calibrate(database, geometries, options)
+            noisy = {pair_id: perturbed(r, noise_deg, rng) for pair_id, r in rotations.items()}
+            return noisy, cameras
+
+        return calibrated_rotations
+
+    with ColmapDatabase(scene.database_path) as database:
+        pair_ids = database.verified_pair_ids()
+        monkeypatch.setattr(graph_module, "_calibrated_rotations", spoilt(3.0))
+        noisier = read_view_graph(database, pair_ids).pairs
+        monkeypatch.setattr(graph_module, "_calibrated_rotations", spoilt(90.0))
+        failed = read_view_graph(database, pair_ids).pairs
+    assert all(p.calibrated for p in noisier)
+    assert not any(p.calibrated for p in failed)
+
+
 def test_a_rejected_pair_whose_inliers_fit_the_graphs_rotation_is_kept(tmp_path: Path) -> None:
     """A pair's pose can be wrong while its matches are right (little parallax, one plane):
     it stays when its own inliers fit the rotation the graph predicts, and goes when they

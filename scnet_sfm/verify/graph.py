@@ -130,6 +130,12 @@ class GraphOptions:
             at least this many verified pairs, else it keeps the database's. A photo matched
             to one or two others leaves its focal length to the noise of as many F matrices
             (docs/verification.md).
+        max_calibrated_closure_ratio: the calibrated cameras are used unless the triangles of
+            pairs close worse with them than with the database's cameras by more than this
+            factor (their 25th-percentile cycle error: a measure of the true triangles) and
+            by more than ``max_rotation_error_deg``. A guess that is the same for every photo
+            can close triangles as well as the truth while it biases rotations
+            (docs/verification.md), so only a calibration that failed outright falls back.
         min_agreeing_share: a pair whose rotation disagrees with the averaged rotations is
             kept when at least this share of its own inliers fits them with one translation
             (:func:`keep_agreeing_pairs`): its matches are right and only its pairwise pose is
@@ -153,6 +159,7 @@ class GraphOptions:
     calibrate: bool = True
     calibration_start: float = 0.6
     min_calibration_pairs: int = 3
+    max_calibrated_closure_ratio: float = 3.0
     min_agreeing_share: float = 0.8
     seed: int = 0
 
@@ -164,6 +171,7 @@ class GraphOptions:
             "rotation_error_scale": self.rotation_error_scale,
             "max_confirmed_rotation_error_deg": self.max_confirmed_rotation_error_deg,
             "calibration_start": self.calibration_start,
+            "max_calibrated_closure_ratio": self.max_calibrated_closure_ratio,
         }
         for name, value in positive.items():
             if not value > 0:
@@ -763,16 +771,19 @@ def read_view_graph(
         return guessed
     rotations, cameras = _calibrated_rotations(database, stored, options)
     calibrated = ViewGraph(_graph_pairs(stored, rotations, confidences or {}), cameras)
-    # Calibration from few F matrices per camera (one camera per internet photo) can end far
-    # from the truth, and then the database's guess gives the better rotations: the cameras
-    # whose triangles close better win. True triangles close near 0 and random ones near
-    # 120 degrees, so a low quantile measures the true ones while a quarter of them are true.
-    # Both hold the same pairs with the same inlier counts, so they share their triangles.
+    # Calibration from few F matrices per camera (one camera per internet photo) can fail
+    # outright, and then the database's guess gives the better rotations. True triangles
+    # close near 0 and random ones near 120 degrees, so a low quantile measures the true ones
+    # while a quarter of them are true. Both hold the same pairs with the same inlier counts,
+    # so they share their triangles.
     triangles = _triangles(_Graph.from_pairs(guessed.pairs), options.max_triangles_per_pair)
     guessed_error, calibrated_error = (
         _closure_error(g.pairs, triangles) for g in (guessed, calibrated)
     )
-    return guessed if guessed_error < calibrated_error else calibrated
+    failed = calibrated_error > max(
+        options.max_calibrated_closure_ratio * guessed_error, options.max_rotation_error_deg
+    )
+    return guessed if failed else calibrated
 
 
 def _graph_pairs(
@@ -800,7 +811,7 @@ def _graph_pairs(
 
 def _closure_error(pairs: Sequence[GraphPair], triangles: np.ndarray) -> float:
     """The 25th percentile of the cycle errors in degrees of ``triangles`` (edge indices into
-    ``pairs``); NaN without one (a NaN never wins the comparison in :func:`read_view_graph`)."""
+    ``pairs``); NaN without one (:func:`read_view_graph` then keeps the calibrated cameras)."""
     if not len(triangles):
         return float("nan")
     rotations = np.array([pair.rotation for pair in pairs])
