@@ -386,10 +386,13 @@ def test_a_camera_in_too_few_pairs_keeps_the_databases_focal_length(tmp_path: Pa
         np.testing.assert_allclose(posed.rotation, guessed.rotation, atol=1e-6)
 
 
-def test_the_guess_is_kept_only_where_calibration_failed_outright(tmp_path, monkeypatch) -> None:
-    """Calibrated rotations are used unless their triangles close far worse than the
-    guessed ones: a calibration whose rotations are noise falls back to the database's
-    cameras, one a few degrees noisier does not."""
+def test_calibrated_rotations_are_kept_unless_the_guess_closes_far_better(
+    tmp_path, monkeypatch
+) -> None:
+    """The guessed focal (1229 px for a true 2000) closes this scene's triangles to 1.5
+    degrees (25th percentile) while it bends rotations by up to tens of degrees: calibrated
+    rotations that close a little worse are kept, a calibration whose rotations are noise
+    falls back to the database's cameras."""
     import scnet_sfm.verify.graph as graph_module
 
     scene = uncalibrated_scene(tmp_path / "database.db")
@@ -406,7 +409,7 @@ def test_the_guess_is_kept_only_where_calibration_failed_outright(tmp_path, monk
 
     with ColmapDatabase(scene.database_path) as database:
         pair_ids = database.verified_pair_ids()
-        monkeypatch.setattr(graph_module, "_calibrated_rotations", spoilt(3.0))
+        monkeypatch.setattr(graph_module, "_calibrated_rotations", spoilt(1.5))
         noisier = read_view_graph(database, pair_ids).pairs
         monkeypatch.setattr(graph_module, "_calibrated_rotations", spoilt(90.0))
         failed = read_view_graph(database, pair_ids).pairs

@@ -130,12 +130,10 @@ class GraphOptions:
             at least this many verified pairs, else it keeps the database's. A photo matched
             to one or two others leaves its focal length to the noise of as many F matrices
             (docs/verification.md).
-        max_calibrated_closure_ratio: the calibrated cameras are used unless the triangles of
-            pairs close worse with them than with the database's cameras by more than this
-            factor (their 25th-percentile cycle error: a measure of the true triangles) and
-            by more than ``max_rotation_error_deg``. A guess that is the same for every photo
-            can close triangles as well as the truth while it biases rotations
-            (docs/verification.md), so only a calibration that failed outright falls back.
+        max_calibrated_closure_ratio: the calibrated cameras are kept where the triangles of
+            pairs close within ``max_rotation_error_deg`` with them and at most this factor
+            worse than with the database's cameras (their 25th-percentile cycle error: a
+            measure of the true triangles); elsewhere the cameras that close them better.
         min_agreeing_share: a pair whose rotation disagrees with the averaged rotations is
             kept when at least this share of its own inliers fits them with one translation
             (:func:`keep_agreeing_pairs`): its matches are right and only its pairwise pose is
@@ -771,19 +769,23 @@ def read_view_graph(
         return guessed
     rotations, cameras = _calibrated_rotations(database, stored, options)
     calibrated = ViewGraph(_graph_pairs(stored, rotations, confidences or {}), cameras)
-    # Calibration from few F matrices per camera (one camera per internet photo) can fail
-    # outright, and then the database's guess gives the better rotations. True triangles
-    # close near 0 and random ones near 120 degrees, so a low quantile measures the true ones
-    # while a quarter of them are true. Both hold the same pairs with the same inlier counts,
-    # so they share their triangles.
+    # Calibration from few F matrices per camera (one camera per internet photo) can fail,
+    # and then the database's guess gives the better rotations. True triangles close near 0
+    # and random ones near 120 degrees, so a low quantile measures the true ones while a
+    # quarter of them are true. Both hold the same pairs with the same inlier counts, so they
+    # share their triangles.
     triangles = _triangles(_Graph.from_pairs(guessed.pairs), options.max_triangles_per_pair)
     guessed_error, calibrated_error = (
         _closure_error(g.pairs, triangles) for g in (guessed, calibrated)
     )
-    failed = calibrated_error > max(
-        options.max_calibrated_closure_ratio * guessed_error, options.max_rotation_error_deg
+    # A guess that is the same for every photo can close triangles as well as the truth while
+    # it biases every rotation, so calibrated rotations whose triangles close within the
+    # rotation threshold are kept unless the guess closes far better. Where neither closes
+    # (focal lengths that F cannot determine: an orbit aimed at one point), the better wins.
+    usable = calibrated_error <= options.max_rotation_error_deg and calibrated_error <= (
+        options.max_calibrated_closure_ratio * guessed_error
     )
-    return guessed if failed else calibrated
+    return calibrated if usable or not calibrated_error > guessed_error else guessed
 
 
 def _graph_pairs(
