@@ -17,7 +17,7 @@ from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, load_journal
 from scnet_sfm.two_view import GeometryOptions
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
-from scnet_sfm.verify.graph import GraphOptions
+from scnet_sfm.verify.graph import AGREEING, GraphOptions
 
 # synthesize_dataset aims every camera at one point, which leaves focal lengths unobservable
 # from F (see docs/verification.md): judge the stored rotations as they are.
@@ -33,6 +33,16 @@ def plant_wrong_rotation(path, image_id1: int, image_id2: int) -> None:
         geometry.cam2_from_cam1 = pycolmap.Rigid3d(
             turn * geometry.cam2_from_cam1.rotation, geometry.cam2_from_cam1.translation
         )
+        db.write_geometries([(image_id1, image_id2, geometry)])
+
+
+def plant_wrong_matches(path, image_id1: int, image_id2: int) -> None:
+    """Also pair each inlier with another one's partner: matches that fit no motion."""
+    with ColmapDatabase(path) as db:
+        geometry = db.geometry(image_id1, image_id2)
+        inliers = geometry.inlier_matches.copy()
+        inliers[:, 1] = np.roll(inliers[:, 1], len(inliers) // 2)
+        geometry.inlier_matches = inliers
         db.write_geometries([(image_id1, image_id2, geometry)])
 
 
@@ -61,6 +71,7 @@ def test_the_graph_removes_a_planted_wrong_pair_and_journals_it(verified):
         before = db.verified_pair_ids()
     wrong = sorted(before)[4]
     plant_wrong_rotation(path, *pycolmap.pair_id_to_image_pair(wrong))
+    plant_wrong_matches(path, *pycolmap.pair_id_to_image_pair(wrong))
     raw = raw_matches(path)
     decisions = []
     # An inlier floor no subset can reach: the pair cannot be re-verified, only rejected.
@@ -76,6 +87,26 @@ def test_the_graph_removes_a_planted_wrong_pair_and_journals_it(verified):
         assert db.verified_pair_ids() == before - {wrong}
     assert load_journal(path)[wrong].num_inliers == 0  # a resumed run counts it as rejected
     assert raw_matches(path) == raw
+
+
+def test_a_pair_with_right_inliers_and_a_wrong_pose_keeps_its_geometry(verified):
+    """Its inliers fit the graph's rotation (a degenerate pairwise pose, not a wrong pair):
+    where re-verification cannot help, the stored geometry stays."""
+    path = verified.database_path
+    wrong = wrong_pair(verified)
+    image_ids = pycolmap.pair_id_to_image_pair(wrong)
+    plant_wrong_rotation(path, *image_ids)
+    with ColmapDatabase(path) as db:
+        planted = db.geometry(*image_ids)
+    decisions = []
+    rule = VerifyOptions(geometry=GeometryOptions(min_num_inliers=10**6))
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET, decisions.append, rule=rule)
+    assert (report.graph_rejected, report.graph_reverified) == (0, 0)
+    verdict = next(v for v in decisions[0].verdicts if v.pair_id == wrong)
+    assert verdict.kept and verdict.reason == AGREEING
+    with ColmapDatabase(path) as db:
+        kept = db.geometry(*image_ids)
+    np.testing.assert_array_equal(kept.inlier_matches, planted.inlier_matches)
 
 
 def test_a_rejected_pair_whose_matches_agree_with_the_graph_is_re_verified(verified):

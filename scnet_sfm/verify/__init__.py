@@ -525,19 +525,18 @@ def check_view_graph(
 ) -> GraphDecision:
     """Reject the verified pairs the view graph contradicts, one journaled batch at a time; a
     rejected or loose pair whose matches hold a minority that agrees with the graph gets that
-    geometry instead (:func:`scnet_sfm.verify.graph.reverify_rejected`)."""
+    geometry instead (:func:`scnet_sfm.verify.graph.reverify_rejected`), and a rejected pair
+    whose own inliers fit the graph keeps its geometry
+    (:func:`scnet_sfm.verify.graph.keep_agreeing_pairs`)."""
     start = time.perf_counter()
     with quiet_colmap():
         graph = read_view_graph(db, db.verified_pair_ids(), options.graph)
-        decision = keep_agreeing_pairs(
-            db,
-            graph,
-            reject_inconsistent_pairs(graph.pairs, options.graph),
-            options.geometry,
-            options.graph.min_agreeing_share,
-        )
+        decision = reject_inconsistent_pairs(graph.pairs, options.graph)
         recovered = reverify_rejected(
             db, graph, decision, options.geometry, options.max_chance_probability
+        )
+        decision = keep_agreeing_pairs(
+            db, graph, decision, options.geometry, options.graph.min_agreeing_share, recovered
         )
     items = [
         (*pycolmap.pair_id_to_image_pair(v.pair_id), recovered.get(v.pair_id))

@@ -63,7 +63,7 @@ from __future__ import annotations
 import copy
 import tempfile
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -938,8 +938,11 @@ def keep_agreeing_pairs(
     decision: GraphDecision,
     geometry: GeometryOptions,
     min_share: float,
+    re_verified: Collection[int] = (),
 ) -> GraphDecision:
-    """The decision with the rejected pairs kept whose own inliers fit the averaged rotations.
+    """The decision with the rejected pairs kept whose own inliers fit the averaged rotations;
+    pairs in ``re_verified`` (:func:`reverify_rejected` gave them a geometry whose pose agrees
+    with the graph, which is better than their own) keep their verdict.
 
     A pair is rejected when its relative rotation disagrees with the graph's. Where the pair's
     matches are right but its pose is not (little parallax, most matches on one plane: an F or
@@ -950,7 +953,8 @@ def keep_agreeing_pairs(
     """
     verdicts = []
     for verdict in decision.verdicts:
-        if not verdict.kept and verdict.averaged_rotation is not None:
+        judged = verdict.averaged_rotation is not None and verdict.pair_id not in re_verified
+        if not verdict.kept and judged:
             share = _inlier_share_agreeing(database, graph, verdict, geometry)
             if share >= min_share:
                 verdict = replace(verdict, kept=True, reason=AGREEING)
