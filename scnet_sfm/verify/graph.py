@@ -40,7 +40,9 @@ functions, used in this order:
   A pair is off the averaged rotations when it is wrong, and also when its matches are right
   but its pose is not (little parallax, most matches on one plane: pycolmap's F or H then
   fits several motions). :func:`keep_agreeing_pairs` tells them apart from the database: the
-  inliers of the second kind still fit the predicted rotation with one translation.
+  inliers of the second kind still fit the predicted rotation with one translation. It runs
+  after :func:`reverify_rejected`, whose new geometry (its pose agrees with the graph) is the
+  better outcome where there is one.
 
   A pair on no cycle of the kept pairs (a bridge) cannot disagree with any rotations and is
   kept, unless its belief is below one half: then nothing is left that could confirm it.
