@@ -787,7 +787,8 @@ def read_view_graph(
     usable = calibrated_error <= options.max_rotation_error_deg and calibrated_error <= (
         options.max_calibrated_closure_ratio * guessed_error
     )
-    return calibrated if usable or not calibrated_error > guessed_error else guessed
+    no_worse = not calibrated_error > guessed_error  # also without triangles (NaN)
+    return calibrated if usable or no_worse else guessed
 
 
 def _graph_pairs(
