@@ -1,7 +1,7 @@
 """Benchmark `scnet-sfm verify` against pycolmap's geometric_verification on the same matches.
 
     python pipelines/bench_verify.py [--pairs 1000] [--memory-pairs 1000,10000] [--out DIR] \
-        [--database NAME=PATH ...] [--device cuda]
+        [--database NAME=PATH ...] [--real-presets small,paper] [--device cuda]
 
 Makes raw-match databases with pycolmap's synthesizer (exhaustive pairs, 30 % outlier matches),
 then, on CPU, times the ``colmap`` baseline (pycolmap's geometric_verification with the
@@ -10,7 +10,8 @@ same database, for the ``small`` and ``paper`` presets (the shipped weights for 
 package has them, else a randomly initialized model: the network's cost does not depend on its
 weights). Peak RSS is measured in a fresh subprocess per run, so it is that run's own.
 ``--database NAME=PATH`` adds real raw-match databases (e.g. bench_graph's ratio and MNN
-databases of Strecha): pairs/s of COLMAP and of verify, and verify's start-up (interpreter and
+databases of Strecha): pairs/s of COLMAP and of verify with each of ``--real-presets``, the
+share of pairs the cascade decided without the network, and verify's start-up (interpreter and
 imports; the run's own time includes loading the weights). ``--ranks N`` times
 ``torchrun --nproc-per-node N`` with one thread per rank against one process with one thread,
 on the ``--pairs`` database and on each ``--database``.
@@ -100,6 +101,7 @@ def run_method(method: str, database: Path, weights: str | None, device: str) ->
         )
         pairs = report.pairs_verified + report.pairs_rejected
     return {
+        "decisive": None if method == "colmap" else report.pairs_decisive,
         "seconds": time.perf_counter() - start,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "pairs": pairs,
@@ -139,13 +141,16 @@ def measure(method: str, source: Path, work: Path, weights: Path | None, device:
 
 
 def real_match_rows(
-    databases: tuple[str, ...], work: Path, weights: Path, device: str
+    databases: tuple[str, ...], work: Path, presets: tuple[str, ...], device: str
 ) -> list[str]:
-    """A table row per ``NAME=PATH`` raw-match database: COLMAP's and verify's pairs/s."""
+    """A table row per ``NAME=PATH`` raw-match database: COLMAP's pairs/s and verify's for each
+    preset, the share of pairs the cascade decided without the network (the first preset's
+    run), verify's start-up and its view-graph stage."""
     lines = [
-        "| database | pairs | COLMAP pairs/s | verify (small) pairs/s | ratio to COLMAP | "
-        "verify start-up s | view-graph stage s |",
-        "|---|---|---|---|---|---|---|",
+        "| database | pairs | COLMAP pairs/s | "
+        + " | ".join(f"verify ({p}) pairs/s | ratio to COLMAP" for p in presets)
+        + " | without the network | verify start-up s | view-graph stage s |",
+        "|---|---|---|" + "---|---|" * len(presets) + "---|---|---|",
     ]
     for entry in databases:
         name, _, path = entry.partition("=")
@@ -153,13 +158,16 @@ def real_match_rows(
         fresh_copy(Path(path), source)
         with open_read_only(source) as reader:
             pairs = len(reader.num_matches())
-        colmap = measure("colmap", source, work, None, device)
-        scnet = measure("scnet", source, work, weights, device)
-        colmap_rate, scnet_rate = pairs / colmap["seconds"], pairs / scnet["seconds"]
+        colmap_rate = pairs / measure("colmap", source, work, None, device)["seconds"]
+        runs = [measure("scnet", source, work, preset_weights(p, work), device) for p in presets]
+        rates = "".join(
+            f" {pairs / run['seconds']:.1f} | {pairs / run['seconds'] / colmap_rate:.2f} |"
+            for run in runs
+        )
         lines.append(
-            f"| {name} | {pairs} | {colmap_rate:.1f} | {scnet_rate:.1f} | "
-            f"{scnet_rate / colmap_rate:.2f} | {scnet['startup_seconds']:.1f} | "
-            f"{graph_share(scnet)} |"
+            f"| {name} | {pairs} | {colmap_rate:.1f} |{rates} "
+            f"{100 * runs[0]['decisive'] / pairs:.0f} % | {runs[0]['startup_seconds']:.1f} | "
+            f"{graph_share(runs[0])} |"
         )
         click.echo(lines[-1], err=True)
     return lines
@@ -223,6 +231,12 @@ def rank_rows(databases: dict[str, Path], work: Path, weights: Path, ranks: int)
     help="a raw-match database of real images to time as well (repeatable)",
 )
 @click.option(
+    "--real-presets",
+    default="small,paper",
+    show_default=True,
+    help="presets timed on each --database",
+)
+@click.option(
     "--ranks",
     default=0,
     show_default=True,
@@ -241,6 +255,7 @@ def main(
     memory_pairs: str,
     out: Path,
     databases: tuple[str, ...],
+    real_presets: str,
     ranks: int,
     device: str,
     case: str | None,
@@ -286,7 +301,8 @@ def main(
         )
         click.echo(lines[-1], err=True)
     if databases:
-        lines += ["", *real_match_rows(databases, out, preset_weights("small", out), device)]
+        presets = tuple(real_presets.split(","))
+        lines += ["", *real_match_rows(databases, out, presets, device)]
     if ranks > 1:
         named = {f"synthetic {pairs}": source}
         named |= {n: Path(p) for n, _, p in (entry.partition("=") for entry in databases)}

@@ -143,6 +143,11 @@ VERIFY_FLAGS = (
         float,
     ),
     KeyFlag(
+        "--cascade/--no-cascade",
+        "cascade",
+        "decide the pairs one model already explains without the network (on by default)",
+    ),
+    KeyFlag(
         "--graph/--no-graph",
         "use_graph",
         "then reject the pairs the view graph contradicts (on by default)",

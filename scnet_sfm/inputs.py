@@ -7,8 +7,10 @@ loading the network.
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 import pycolmap
@@ -17,6 +19,7 @@ from .colmap import ColmapDatabase, DatabaseReader, ImagePair
 from .two_view import normalize_keypoints
 
 MIN_CORRESPONDENCES = 8  # the 8-point minimum: fewer matches cannot define a geometry
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -66,3 +69,14 @@ class PairReader:
 def batches(items: list, size: int) -> Iterator[list]:
     for start in range(0, len(items), size):
         yield items[start : start + size]
+
+
+def lookahead(items: Iterable[T], ahead: int) -> Iterator[T]:
+    """The items of ``items`` in order, each yielded once the ``ahead`` after it are made: a
+    generator upstream then works that far ahead of its consumer."""
+    made: deque[T] = deque()
+    for item in items:
+        made.append(item)
+        if len(made) > ahead:
+            yield made.popleft()
+    yield from made

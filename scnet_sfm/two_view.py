@@ -8,8 +8,8 @@ verification would decide them. In pycolmap 4.2.1 that means CALIBRATED (with E)
 cameras have a prior focal length; otherwise UNCALIBRATED with F (plus E and a refined shared
 camera when both images share one pinhole camera, or E when one side has a prior focal), and
 DEGENERATE for fisheye pairs without a prior focal length. The one estimator that is not
-pycolmap's, OpenCV's PROSAC (:func:`prosac_fundamental_inliers`), only proposes an inlier set
-that pycolmap then estimates from.
+pycolmap's, OpenCV's USAC (:func:`usac_fundamental`), only proposes an inlier set that
+pycolmap then estimates from.
 """
 
 from __future__ import annotations
@@ -157,35 +157,41 @@ def geometry_from_inliers(
     return geometry
 
 
-def prosac_fundamental_inliers(
+def usac_fundamental(
     points1: np.ndarray,
     points2: np.ndarray,
-    ranked_matches: np.ndarray,
+    matches: np.ndarray,
     options: GeometryOptions | None = None,
-) -> np.ndarray:
-    """Inliers of a fundamental matrix found by PROSAC (OpenCV USAC) on ranked matches.
+    *,
+    ranked: bool,
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """A fundamental matrix and its inliers, found by OpenCV's USAC (MSAC score, inner LO).
 
-    pycolmap's RANSAC samples uniformly; PROSAC (Chum and Matas, CVPR 2005) samples the
-    best-ranked matches first, which is what a learned score is for. Only the inlier set is
-    used: the geometry itself is estimated by pycolmap on it (:func:`estimate_geometry`).
+    pycolmap's RANSAC samples uniformly; with ``ranked`` the matches come most trusted first
+    and PROSAC (Chum and Matas, CVPR 2005) samples the best-ranked ones first, which is what a
+    learned score is for; without it the sampling is uniform (a cheap probe of how many
+    matches one model explains). Only the inlier set and the matrix are used: the geometry
+    itself is estimated by pycolmap (:func:`estimate_geometry`).
 
     Args:
         points1, points2: (K1, 2), (K2, 2) keypoint pixel positions.
-        ranked_matches: (M, 2) keypoint indices, most trusted first.
+        matches: (M, 2) keypoint indices (ranked: most trusted first).
         options: threshold, confidence, trials and seed (defaults: GeometryOptions()).
+        ranked: PROSAC over ``matches`` in their order, else uniform sampling.
 
     Returns:
-        (M,) bool mask over ``ranked_matches``; all False when no model was found.
+        (F, inliers): the (3, 3) matrix, None when no model was found, and an (M,) bool mask
+        over ``matches`` (all False without a model).
     """
     options = options or GeometryOptions()
     points1 = as_points(points1, "points1")
     points2 = as_points(points2, "points2")
-    ranked_matches = _as_matches(ranked_matches, len(points1), len(points2)).astype(np.int64)
-    found = np.zeros(len(ranked_matches), dtype=bool)
-    if len(ranked_matches) < 8:
-        return found
+    matches = _as_matches(matches, len(points1), len(points2)).astype(np.int64)
+    found = np.zeros(len(matches), dtype=bool)
+    if len(matches) < 8:
+        return None, found
     params = cv2.UsacParams()
-    params.sampler = cv2.SAMPLING_PROSAC
+    params.sampler = cv2.SAMPLING_PROSAC if ranked else cv2.SAMPLING_UNIFORM
     params.score = cv2.SCORE_METHOD_MSAC
     params.loMethod = cv2.LOCAL_OPTIM_INNER_LO
     params.threshold = options.max_error_px
@@ -194,12 +200,10 @@ def prosac_fundamental_inliers(
     # OpenCV's generator is seeded per call; -1 (COLMAP's clock seed) maps to a fresh draw.
     seed = options.random_seed if options.random_seed >= 0 else np.random.randint(2**31 - 1)
     params.randomGeneratorState = seed
-    matrix, mask = cv2.findFundamentalMat(
-        points1[ranked_matches[:, 0]], points2[ranked_matches[:, 1]], params
-    )
-    if matrix is None or mask is None:
-        return found
-    return mask.ravel().astype(bool)
+    matrix, mask = cv2.findFundamentalMat(points1[matches[:, 0]], points2[matches[:, 1]], params)
+    if matrix is None or mask is None or matrix.shape != (3, 3):
+        return None, found
+    return matrix, mask.ravel().astype(bool)
 
 
 def consistent_matches(

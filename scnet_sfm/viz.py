@@ -244,12 +244,13 @@ def logit_histogram(logits: np.ndarray) -> np.ndarray:
 
 
 class PairLogger:
-    """``on_pair`` callback of ``verify_database`` that logs a sample of the scored pairs.
+    """``on_pair`` callback of ``verify_database`` that logs a sample of the decided pairs.
 
-    Every k-th scored pair is logged, k = ceil(pairs with enough matches / ``max_pairs``), so
+    Every k-th decided pair is logged, k = ceil(pairs with enough matches / ``max_pairs``), so
     that at most ``max_pairs`` pairs are logged whatever the database size (fewer when a
-    resumed run skips pairs). The running histogram covers every scored pair. Call
-    ``finish()`` after verification to log the final histogram.
+    resumed run skips pairs). The running histogram covers every pair the network scored; a
+    pair the cascade decided without it is logged with its matches and verdict, and an empty
+    score chart. Call ``finish()`` after verification to log the final histogram.
 
     Args:
         opened: the recording.
@@ -283,15 +284,16 @@ class PairLogger:
         with colmap.open_read_only(database) as reader:
             total = reader.num_matched_pairs(MIN_CORRESPONDENCES)
         self.stride = math.ceil(total / max_pairs) if max_pairs and total else 0
-        self.scored = 0
+        self.seen = 0
         self.logged = 0
         self._histogram = np.zeros(len(LOGIT_BIN_EDGES) - 1, dtype=np.int64)
         opened.add_view("verify", _verify_view)
 
-    def __call__(self, item, logits: np.ndarray, geometry) -> None:
-        index = self.scored
-        self.scored += 1
-        self._histogram += logit_histogram(logits)
+    def __call__(self, item, logits: np.ndarray | None, geometry) -> None:
+        index = self.seen
+        self.seen += 1
+        if logits is not None:
+            self._histogram += logit_histogram(logits)
         if not self.stride or index % self.stride:
             return
         self._stream.set_time("pair", sequence=index)
@@ -305,15 +307,15 @@ class PairLogger:
 
     def finish(self) -> None:
         """Log the histogram of all scored pairs at the last pair's position."""
-        if self.scored:
-            self._stream.set_time("pair", sequence=self.scored - 1)
+        if self.seen:
+            self._stream.set_time("pair", sequence=self.seen - 1)
             self._log_histogram()
 
     def _log_histogram(self) -> None:
         chart = self._rr.BarChart(self._histogram, abscissa=LOGIT_BIN_CENTERS)
         self._stream.log("verify/scores/all", chart)
 
-    def _log_pair(self, item, logits: np.ndarray, geometry) -> None:
+    def _log_pair(self, item, logits: np.ndarray | None, geometry) -> None:
         rr, stream, pair = self._rr, self._stream, item.pair
         info1, info2 = self._infos[pair.image_id1], self._infos[pair.image_id2]
         size1 = self._images.scaled_size(info1.width, info1.height)
@@ -333,10 +335,16 @@ class PairLogger:
         points2 = item.keypoints2[pair.matches[:, 1]] * scale2 + offset
         ends = np.stack([points1, points2], axis=1)
         inliers = inlier_mask(pair.matches, geometry)
-        drawn = self._log_matches(ends, inliers, np.char.mod("%.2f", logits))
-        chart = rr.BarChart(logit_histogram(logits), abscissa=LOGIT_BIN_CENTERS)
-        stream.log("verify/scores/pair", chart)
+        if logits is None:  # decided by the cascade: no scores to label or count
+            labels = np.full(len(inliers), "no score")
+            counts = np.zeros(len(LOGIT_BIN_CENTERS), dtype=np.int64)
+        else:
+            labels, counts = np.char.mod("%.2f", logits), logit_histogram(logits)
+        drawn = self._log_matches(ends, inliers, labels)
+        stream.log("verify/scores/pair", rr.BarChart(counts, abscissa=LOGIT_BIN_CENTERS))
         verdict = "rejected" if geometry is None else _config_name(geometry)
+        if logits is None:
+            verdict += ", decided without the network"
         stream.log(
             "verify/info",
             rr.TextDocument(

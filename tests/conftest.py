@@ -248,3 +248,47 @@ def join_as_rank(rank: int, world_size: int, port: int) -> None:
         WORLD_SIZE=str(world_size),
         LOCAL_WORLD_SIZE=str(world_size),
     )
+
+
+def facade_pair(seed: int = 0):
+    """A pair of views of a facade (plane z = 10) with 30 % of the scene off the plane, and
+    uniform outliers: keypoints, matches (i, i) and which of them are planar / true."""
+    rng = np.random.default_rng(seed)
+    camera = pycolmap.Camera(
+        model="SIMPLE_PINHOLE", width=1000, height=800, params=[800.0, 500.0, 400.0]
+    )
+    planar = np.c_[rng.uniform(-4, 4, (420, 2)), np.full(420, 10.0)]
+    off_plane = np.c_[rng.uniform(-3, 3, (180, 2)), rng.uniform(4, 8, 180)]
+    points = np.vstack([planar, off_plane])
+    rotation = pycolmap.Rotation3d(np.array([0.0, 0.15, 0.0]))
+    cam2_from_world = pycolmap.Rigid3d(rotation, np.array([-2.0, 0.1, 0.3]))
+    first = np.array([camera.img_from_cam(p) for p in points])
+    second = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
+    outliers = rng.uniform(0, 1, (300, 4)) * [1000, 800, 1000, 800]
+    keypoints1 = np.vstack([first, outliers[:, :2]]) + rng.normal(scale=0.3, size=(900, 2))
+    keypoints2 = np.vstack([second, outliers[:, 2:]]) + rng.normal(scale=0.3, size=(900, 2))
+    kinds = np.array(["plane"] * 420 + ["off"] * 180 + ["outlier"] * 300)
+    return camera, keypoints1, keypoints2, kinds
+
+
+class FixedCamera:
+    """A PairReader stand-in whose every image has one camera."""
+
+    def __init__(self, camera):
+        self._camera = camera
+
+    def camera(self, image_id: int) -> pycolmap.Camera:
+        return self._camera
+
+
+def pair_input(keypoints1, keypoints2):
+    """A PairInput of matches (i, i) between two keypoint arrays of equal length."""
+    from scnet_sfm.colmap import ImagePair
+    from scnet_sfm.inputs import PairInput
+
+    count = len(keypoints1)
+    matches = np.repeat(np.arange(count, dtype=np.uint32)[:, None], 2, axis=1)
+    pair = ImagePair(pycolmap.image_pair_to_pair_id(1, 2), 1, 2, matches)
+    return PairInput(
+        pair, np.zeros((count, 4), np.float32), np.ones(count, bool), keypoints1, keypoints2
+    )

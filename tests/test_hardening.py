@@ -299,7 +299,8 @@ def test_pairs_the_network_cannot_score_get_colmaps_estimation(synthetic_scene, 
         keypoints[np.asarray(db.read_matches(1, 2))[0, 0], :2] = 1e30  # finite, absurd
         db.update_keypoints(1, keypoints.astype(np.float32))
         image1_pairs = sum(1 in pycolmap.pair_id_to_image_pair(p) for p in db.read_num_matches()[0])
-    report = verify_database(path, VerifyOptions(weights=tiny_weights), QUIET)
+    # Without the cascade, which would decide these pairs by their model before the network.
+    report = verify_database(path, VerifyOptions(weights=tiny_weights, cascade=False), QUIET)
     assert report.pairs_unscored == image1_pairs
     assert report.pairs_verified == report.pairs_total  # COLMAP's estimation finds them
     assert report.to_dict()["pairs_unscored"] == image1_pairs

@@ -13,7 +13,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import start_verify, wait_for_journal_lines
+from conftest import FixedCamera, facade_pair, pair_input, start_verify, wait_for_journal_lines
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, journal_path
@@ -70,9 +70,9 @@ def test_verify_recovers_true_inliers_and_mapping_registers_all(
 ):
     scene = make_scene(inlier_match_ratio=0.4, images_per_camera=4)
     matches_before = raw_matches(scene.database_path)
-    report = verify_database(
-        scene.database_path, VerifyOptions(weights=tiny_weights, mode=mode), QUIET
-    )
+    # Every pair through the network: the modes are what is measured here.
+    options = VerifyOptions(weights=tiny_weights, mode=mode, cascade=False)
+    report = verify_database(scene.database_path, options, QUIET)
     assert report.pairs_total == len(scene.true_inliers)
     assert report.pairs_verified == report.pairs_total
     precision, recall = precision_recall(scene, written_inliers(scene.database_path))
@@ -290,41 +290,12 @@ def test_verify_options_reject_unknown_keys():
         from_mapping(VerifyOptions, {"geometry": {"max_error": 3}})
 
 
-def _facade_pair(seed: int = 0):
-    """A pair of views of a facade (plane z = 10) with 30 % of the scene off the plane, and
-    uniform outliers: keypoints, matches (i, i) and which of them are planar / true."""
-    rng = np.random.default_rng(seed)
-    camera = pycolmap.Camera(
-        model="SIMPLE_PINHOLE", width=1000, height=800, params=[800.0, 500.0, 400.0]
-    )
-    planar = np.c_[rng.uniform(-4, 4, (420, 2)), np.full(420, 10.0)]
-    off_plane = np.c_[rng.uniform(-3, 3, (180, 2)), rng.uniform(4, 8, 180)]
-    points = np.vstack([planar, off_plane])
-    rotation = pycolmap.Rotation3d(np.array([0.0, 0.15, 0.0]))
-    cam2_from_world = pycolmap.Rigid3d(rotation, np.array([-2.0, 0.1, 0.3]))
-    first = np.array([camera.img_from_cam(p) for p in points])
-    second = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
-    outliers = rng.uniform(0, 1, (300, 4)) * [1000, 800, 1000, 800]
-    keypoints1 = np.vstack([first, outliers[:, :2]]) + rng.normal(scale=0.3, size=(900, 2))
-    keypoints2 = np.vstack([second, outliers[:, 2:]]) + rng.normal(scale=0.3, size=(900, 2))
-    kinds = np.array(["plane"] * 420 + ["off"] * 180 + ["outlier"] * 300)
-    return camera, keypoints1, keypoints2, kinds
-
-
-class _Cameras:
-    def __init__(self, camera):
-        self._camera = camera
-
-    def camera(self, image_id: int) -> pycolmap.Camera:
-        return self._camera
-
-
 def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
     from scnet_sfm.colmap import ImagePair
     from scnet_sfm.inputs import PairInput
     from scnet_sfm.verify.decide import decide
 
-    camera, keypoints1, keypoints2, kinds = _facade_pair()
+    camera, keypoints1, keypoints2, kinds = facade_pair()
     matches = np.repeat(np.arange(len(kinds), dtype=np.uint32)[:, None], 2, axis=1)
     pair = ImagePair(pycolmap.image_pair_to_pair_id(1, 2), 1, 2, matches)
     item = PairInput(
@@ -336,7 +307,7 @@ def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
     )
     # The network is sure of the facade only: pruning leaves a planar-looking set.
     logits = np.where(kinds == "plane", 5.0, -5.0)
-    geometry = decide(_Cameras(camera), item, logits, VerifyOptions(mode="hybrid"))
+    geometry = decide(FixedCamera(camera), item, logits, VerifyOptions(mode="hybrid"))
     inliers = np.asarray(geometry.inlier_matches)[:, 0]
     assert geometry.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
     assert (kinds[inliers] == "off").sum() > 0.95 * 180
@@ -350,20 +321,8 @@ def test_hybrid_keeps_off_plane_inliers_the_network_pruned():
         keypoints1,
         keypoints2,
     )
-    geometry = decide(_Cameras(camera), item, logits[facade], VerifyOptions())
+    geometry = decide(FixedCamera(camera), item, logits[facade], VerifyOptions())
     assert geometry.config == pycolmap.TwoViewGeometryConfiguration.PLANAR
-
-
-def _pair_input(keypoints1, keypoints2):
-    from scnet_sfm.colmap import ImagePair
-    from scnet_sfm.inputs import PairInput
-
-    count = len(keypoints1)
-    matches = np.repeat(np.arange(count, dtype=np.uint32)[:, None], 2, axis=1)
-    pair = ImagePair(pycolmap.image_pair_to_pair_id(1, 2), 1, 2, matches)
-    return PairInput(
-        pair, np.zeros((count, 4), np.float32), np.ones(count, bool), keypoints1, keypoints2
-    )
 
 
 def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_pair():
@@ -376,11 +335,11 @@ def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_p
     # Unrelated images: 600 mutual-nearest-neighbour matches at random positions. RANSAC
     # still finds an epipolar model with more than COLMAP's 15 inliers.
     noise = rng.uniform(0, 1, (600, 4)) * [640, 480, 640, 480]
-    item = _pair_input(noise[:, :2], noise[:, 2:])
+    item = pair_input(noise[:, :2], noise[:, 2:])
     logits = np.zeros(600)  # an unsure network: every match reaches the estimator
     off = VerifyOptions(max_chance_probability=1.0)
-    assert decide(_Cameras(camera), item, logits, off) is not None
-    assert decide(_Cameras(camera), item, logits, VerifyOptions()) is None
+    assert decide(FixedCamera(camera), item, logits, off) is not None
+    assert decide(FixedCamera(camera), item, logits, VerifyOptions()) is None
     # A real pair with 10 % inliers (60 of 600) is far beyond chance and stays verified.
     points = np.c_[rng.uniform(-2, 2, (60, 2)), rng.uniform(6, 10, 60)]
     cam2_from_world = pycolmap.Rigid3d(
@@ -388,10 +347,10 @@ def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_p
     )
     true1 = np.array([camera.img_from_cam(p) for p in points])
     true2 = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
-    item = _pair_input(np.vstack([true1, noise[60:, :2]]), np.vstack([true2, noise[60:, 2:]]))
+    item = pair_input(np.vstack([true1, noise[60:, :2]]), np.vstack([true2, noise[60:, 2:]]))
     # The network keeps the true matches and 50 outliers; recollection counts all 600.
     logits = np.r_[np.full(60, 3.0), np.full(50, -1.0), np.full(490, -5.0)]
-    geometry = decide(_Cameras(camera), item, logits, VerifyOptions())
+    geometry = decide(FixedCamera(camera), item, logits, VerifyOptions())
     assert geometry is not None
     assert np.isin(np.arange(60), np.asarray(geometry.inlier_matches)[:, 0]).mean() > 0.9
 
@@ -427,7 +386,7 @@ def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_
     true1 = np.array([camera.img_from_cam(p) for p in points])
     true2 = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
     noise = rng.uniform(0, 1, (2400, 4)) * [1600, 1200, 1600, 1200]
-    item = _pair_input(np.vstack([true1, noise[:, :2]]), np.vstack([true2, noise[:, 2:]]))
+    item = pair_input(np.vstack([true1, noise[:, :2]]), np.vstack([true2, noise[:, 2:]]))
     # The network ranks the 80 true matches first but is unsure of 1,600 outliers: the cut
     # keeps them all (5 % inliers, hopeless for 7-point samples drawn uniformly).
     logits = np.r_[rng.uniform(0.5, 2.0, 80), rng.uniform(-1.5, 0.4, 1600), np.full(800, -6.0)]
@@ -435,11 +394,11 @@ def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_
     pruned = pruned_hypothesis(inputs, item, logits, VerifyOptions())
     found_by_cut = 0 if pruned is None else np.isin(np.arange(80), pruned.inlier_matches).mean()
     assert found_by_cut < 0.5
-    geometry = decide(_Cameras(camera), item, logits, VerifyOptions())
+    geometry = decide(FixedCamera(camera), item, logits, VerifyOptions())
     inliers = np.asarray(geometry.inlier_matches)[:, 0]
     assert np.isin(np.arange(80), inliers).mean() > 0.95
     # Seeded: the same pair gets the same geometry again (resume, re-runs).
-    again = decide(_Cameras(camera), item, logits, VerifyOptions())
+    again = decide(FixedCamera(camera), item, logits, VerifyOptions())
     assert np.array_equal(np.asarray(again.inlier_matches), np.asarray(geometry.inlier_matches))
 
 

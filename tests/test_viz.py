@@ -47,8 +47,9 @@ def scene_with_images(make_scene, tmp_path):
     return scene, images
 
 
-def verify_with_recording(scene, weights, rrd, images=None, **logger_options):
-    options = VerifyOptions(weights=weights)
+def verify_with_recording(scene, weights, rrd, images=None, cascade=False, **logger_options):
+    """A dry run logged to ``rrd``; by default every pair through the network (scores)."""
+    options = VerifyOptions(weights=weights, cascade=cascade)
     run = VerifyRun(device="cpu", dry_run=True, progress=False)
     with viz.recording(rrd) as opened:
         logger = viz.PairLogger(opened, scene.database_path, images, **logger_options)
@@ -64,7 +65,7 @@ def test_pairs_are_logged_with_images_matches_scores(scene_with_images, tiny_wei
     scene, images = scene_with_images
     rrd = tmp_path / "verify.rrd"
     logger = verify_with_recording(scene, tiny_weights, rrd, images)
-    assert logger.scored == logger.logged == 6  # 4 images: 6 pairs, all below the cap
+    assert logger.seen == logger.logged == 6  # 4 images: 6 pairs, all below the cap
     found = rrd_entities(rrd)
     for entity, column in [
         ("/verify/pair/image", "EncodedImage:blob"),
@@ -94,6 +95,25 @@ def test_pairs_are_logged_with_images_matches_scores(scene_with_images, tiny_wei
     assert sum(histogram["buffer"]) == sum(counts)
 
 
+def test_pairs_decided_without_the_network_are_logged_without_scores(
+    scene_with_images, tiny_weights, tmp_path
+):
+    scene, images = scene_with_images
+    rrd = tmp_path / "verify.rrd"
+    logger = verify_with_recording(scene, tiny_weights, rrd, images, cascade=True)
+    assert logger.seen == logger.logged == 6  # every pair, whoever decided it
+    texts = [row[0] for row in rrd_rows(rrd, "/verify/info", "TextDocument:text")]
+    cascaded = sum("decided without the network" in text for text in texts)
+    assert cascaded > 0
+    labels = rrd_rows(rrd, "/verify/pair/keypoints", "Points2D:labels")
+    assert sum(all(x == "no score" for x in pair) for pair in labels) == cascaded
+    # The histogram counts the matches the network scored, none of the cascade's.
+    with pycolmap.Database.open(scene.database_path) as database:
+        counts = dict(zip(*database.read_num_matches(), strict=True))
+    (histogram,) = rrd_rows(rrd, "/verify/scores/all", "BarChart:values")[-1]
+    assert sum(histogram["buffer"]) < sum(counts.values())
+
+
 def test_lines_are_capped_per_pair_keypoints_are_not(scene_with_images, tiny_weights, tmp_path):
     scene, images = scene_with_images
     rrd = tmp_path / "verify.rrd"
@@ -107,7 +127,7 @@ def test_lines_are_capped_per_pair_keypoints_are_not(scene_with_images, tiny_wei
 def test_large_databases_log_a_bounded_deterministic_sample(make_scene, tiny_weights, tmp_path):
     scene = make_scene(num_cameras=2, images_per_camera=4, num_points3D=150)  # 28 pairs
     logger = verify_with_recording(scene, tiny_weights, tmp_path / "a.rrd", max_pairs=5)
-    assert logger.scored == 28
+    assert logger.seen == 28
     assert logger.stride == 6 and logger.logged == 5  # pairs 0, 6, 12, 18, 24
     assert timeline(tmp_path / "a.rrd", "/verify/pair/inliers", "pair") == [0, 6, 12, 18, 24]
     none = verify_with_recording(scene, tiny_weights, tmp_path / "b.rrd", max_pairs=0)

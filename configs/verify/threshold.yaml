@@ -2,4 +2,6 @@
 # geometry on those alone.
 # Use: scnet-sfm verify database.db --config threshold
 mode: threshold
+# Every pair through the network: the cascade would decide the easy ones by their model.
+cascade: false
 logit_threshold: 0.0

@@ -9,6 +9,10 @@ writes into the database holds its run lock (:mod:`scnet_sfm.colmap.lock`), and 
 to ``<database>.bak`` before its first write unless an earlier run's backup of the original
 is there; a run with nothing to do writes nothing, not even a backup.
 
+A pair whose matches are mostly inliers of one model is decided first, without the network
+(the cascade, :func:`scnet_sfm.verify.decide.decisive_geometry`; ``cascade=False`` turns it
+off); the network scores the others.
+
 Inlier modes:
 - ``threshold``: the paper's rule, logit > ``logit_threshold``; pycolmap then estimates E / F / H
   and the configuration on those inliers only.
@@ -54,10 +58,10 @@ from .. import colmap
 from ..colmap import ColmapDatabase
 from ..device import resolve_device
 from ..errors import ConfigError, DatabaseError
-from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches
+from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches, lookahead
 from ..stages import quiet_colmap
 from . import distributed
-from .decide import decide, has_scores
+from .decide import decide, decisive_geometry, has_scores
 from .graph import (
     GraphDecision,
     GraphOptions,
@@ -79,7 +83,7 @@ from .shards import (
     settings_of,
 )
 
-PairCallback = Callable[[PairInput, np.ndarray, "pycolmap.TwoViewGeometry | None"], None]
+PairCallback = Callable[[PairInput, "np.ndarray | None", "pycolmap.TwoViewGeometry | None"], None]
 GraphCallback = Callable[[GraphDecision], None]
 
 __all__ = [
@@ -106,6 +110,7 @@ class VerifyReport:
     pairs_verified: int = 0
     pairs_rejected: int = 0
     pairs_unscored: int = 0
+    pairs_decisive: int = 0
     inliers: int = 0
     matches: int = 0
     seconds: float = 0.0
@@ -136,6 +141,12 @@ class VerifyReport:
             f"{self.pairs_skipped} skipped (already verified) of {self.pairs_total}; "
             f"{counted(self.inliers, 'inlier')} of {counted(self.matches, 'match')}; "
             f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
+            + (
+                f"; {self.pairs_decisive} decided without the network (one model explains "
+                "most of their matches)"
+                if self.pairs_decisive
+                else ""
+            )
             + (
                 f"; {counted(self.pairs_unscored, 'pair')} with non-finite network scores "
                 "decided by COLMAP's plain estimation"
@@ -260,7 +271,8 @@ def verify_database(
     ``options`` decide the pairs; ``run`` says how this run goes (device, batches, backup,
     dry run, output copy, progress, shard).
 
-    ``on_pair(item, logits, geometry)`` is called for each pair this process scores and
+    ``on_pair(item, logits, geometry)`` is called for each pair this process decides (logits
+    None for a pair the cascade decided without the network) and
     ``on_graph(decision)`` once with the view-graph stage's decision (e.g. to log them to
     rerun). Input a user must fix raises DatabaseError / WeightsError before anything is
     written, and leaves the database byte-identical. Under torchrun every rank returns a
@@ -472,28 +484,29 @@ def run_batches(source, model, todo, options, run, device, report, on_pair, writ
     ``DatabaseReader``) and hand each batch's verdicts to ``write`` (a journaled transaction,
     or a shard file).
 
-    With more than one thread, the network scores batch k + 1 while the thread pool
-    estimates batch k: on a CPU the two take comparable time (mutual-nearest-neighbour
-    matches: 40 % network, 60 % estimation). With one thread they take turns, so that a
+    Each batch goes through three steps: the cascade's decisions in the thread pool
+    (:func:`probe_chunk`), the network on the pairs it left (:func:`submit_chunk`, which
+    starts their decisions in the pool) and the verdicts (:func:`finish_chunk`). With more
+    than one thread every step works one batch ahead of the next, so the network scores
+    batch k + 1 while the pool estimates batch k and probes batch k + 2: on a CPU the network
+    and the estimation take comparable time. With one thread they take turns, so that a
     process given one core (a torchrun rank among as many as there are cores) uses one.
     Each pair's result is the same either way.
     """
     reader = PairReader(source)
     threads = run.num_threads or os.cpu_count() or 1
+    ahead = 1 if threads > 1 else 0
     with progress_bar(len(todo), run.progress) as progress, ThreadPoolExecutor(threads) as pool:
-        pending = None
-        for chunk_ids in batches(todo, run.batch_size):
-            chunk = list(source.iter_pairs(chunk_ids))
-            scored = score_chunk(model, reader, chunk, device)
-            submitted = submit_chunk(pool, reader, chunk, scored, options)
-            if pending is not None:
-                finish_chunk(pending, write, report, on_pair, progress)
-            pending = submitted
-            if threads == 1:
-                finish_chunk(pending, write, report, on_pair, progress)
-                pending = None
-        if pending is not None:
-            finish_chunk(pending, write, report, on_pair, progress)
+        probed = (
+            probe_chunk(pool, reader, list(source.iter_pairs(chunk_ids)), options)
+            for chunk_ids in batches(todo, run.batch_size)
+        )
+        submitted = (
+            submit_chunk(pool, model, reader, batch, device, options)
+            for batch in lookahead(probed, ahead)
+        )
+        for batch in lookahead(submitted, ahead):
+            finish_chunk(batch, write, report, on_pair, progress)
 
 
 def finish_chunk(submitted, write, report, on_pair, progress) -> None:
@@ -508,6 +521,7 @@ def count_decided(report: VerifyReport, decided: Sequence[DecidedPair]) -> None:
     for pair in decided:
         report.matches += pair.num_matches
         report.pairs_unscored += not pair.scored
+        report.pairs_decisive += pair.decisive
         if pair.geometry is None:
             report.pairs_rejected += 1
         else:
@@ -578,38 +592,58 @@ def verify_view_graph(
     return report
 
 
-def score_chunk(model, reader, chunk, device) -> tuple[list, list]:
-    """(inputs, logits) of the batch's pairs that have enough matches to score."""
+def probe_chunk(pool: ThreadPoolExecutor, reader, chunk, options):
+    """Read one batch and start the cascade's decisions of its pairs in the pool
+    (:func:`scnet_sfm.verify.decide.decisive_geometry`); returns what :func:`submit_chunk`
+    needs. Pairs too small to score are left out: they are rejected."""
     inputs = [reader.read(p) for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
-    return inputs, (predict_logits(model, inputs, device) if inputs else [])
+    probes = [
+        pool.submit(decisive_geometry, reader, item, options) if options.cascade else None
+        for item in inputs
+    ]
+    return chunk, inputs, probes
 
 
-def submit_chunk(executor: ThreadPoolExecutor, reader, chunk, scored, options):
-    """Start deciding one scored batch in the pool; returns what :func:`collect_chunk` needs.
+def submit_chunk(pool: ThreadPoolExecutor, model, reader, probed, device, options):
+    """Score the batch's pairs that the cascade left undecided and start deciding them in the
+    pool; returns what :func:`collect_chunk` needs.
 
     Pairs are decided in parallel threads (pycolmap's estimator releases the GIL, and each
     estimation is seeded, so results do not depend on the thread count or on the overlap).
     """
-    inputs, logits = scored
-    futures = [
-        executor.submit(decide, reader, item, pair_logits, options)
-        for item, pair_logits in zip(inputs, logits, strict=True)
-    ]
-    return chunk, inputs, logits, futures
+    chunk, inputs, probes = probed
+    decisive = [probe.result() if probe is not None else None for probe in probes]
+    undecided = [item for item, geometry in zip(inputs, decisive, strict=True) if geometry is None]
+    scores = iter(predict_logits(model, undecided, device) if undecided else [])
+    outcomes = []
+    for item, geometry in zip(inputs, decisive, strict=True):
+        if geometry is not None:
+            outcomes.append((item, None, geometry))
+        else:
+            logits = next(scores)
+            outcomes.append((item, logits, pool.submit(decide, reader, item, logits, options)))
+    return chunk, outcomes
 
 
 def collect_chunk(submitted, on_pair) -> list[DecidedPair]:
-    """The verdicts of one submitted batch, in pair order; ``on_pair`` runs in this thread.
-    A pair too small to score counts as scored: it is rejected."""
-    chunk, inputs, logits, futures = submitted
+    """The verdicts of one submitted batch, in pair order; ``on_pair`` runs in this thread for
+    each pair with enough matches to decide (logits None where the cascade decided it). A pair
+    too small to score counts as scored: it is rejected."""
+    chunk, outcomes = submitted
     decided = {}
-    for item, pair_logits, future in zip(inputs, logits, futures, strict=True):
-        geometry = future.result()
-        decided[item.pair.pair_id] = geometry, has_scores(pair_logits)
+    for item, logits, outcome in outcomes:
+        if logits is None:
+            geometry, verdict = outcome, (outcome, True, True)
+        else:
+            geometry = outcome.result()
+            verdict = geometry, has_scores(logits), False
+        decided[item.pair.pair_id] = verdict
         if on_pair is not None:
-            on_pair(item, pair_logits, geometry)
+            on_pair(item, logits, geometry)
     return [
-        DecidedPair(p.image_id1, p.image_id2, len(p.matches), *decided.get(p.pair_id, (None, True)))
+        DecidedPair(
+            p.image_id1, p.image_id2, len(p.matches), *decided.get(p.pair_id, (None, True, False))
+        )
         for p in chunk
     ]
 

@@ -1,13 +1,20 @@
 """The per-pair decision: inliers and geometry from SC-Net's logits, or None (rejected).
 
+A pair whose matches are mostly inliers of one model is decided before the network runs
+(:func:`decisive_geometry`): there uniform sampling finds the model at once and the network's
+ranking has nothing to add, so only the other pairs cost a forward pass.
+
 Pure per pair: it reads nothing but its arguments, so tests call it without a database.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pycolmap
 
+from ..epipolar import sampson_error
 from ..inputs import PairInput, PairReader
 from ..two_view import (
     consistent_matches,
@@ -16,13 +23,18 @@ from ..two_view import (
     geometry_from_inliers,
     is_homography,
     is_verified,
-    prosac_fundamental_inliers,
+    usac_fundamental,
 )
 from .options import VerifyOptions
 
 # Share of a pruned-set homography's inliers that the model of all raw matches must
 # explain to replace it (see prefer_full_set).
 PLANAR_AGREEMENT = 0.9
+# A decisive pair's geometry is estimated on the matches within this multiple of the RANSAC
+# threshold of its probe's model: wide enough to hold the true matches that a slightly-off
+# probe model puts just past the threshold, and it leaves the outliers out, as the network's
+# cut would (docs/performance.md measures it against the network's path).
+DECISIVE_REACH = 2.0
 
 
 def decide(
@@ -37,16 +49,66 @@ def decide(
         geometry = estimate_pair(reader, item, logits, options)
     else:
         geometry = unguided_geometry(reader, item, options)
-    if geometry is None or explained_by_chance(
+    return geometry if passes_chance_test(reader, item, geometry, options) else None
+
+
+def decisive_geometry(
+    reader: PairReader, item: PairInput, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """The geometry of a pair whose matches are mostly inliers, decided without the network;
+    None when the pair needs the network (:func:`decide`).
+
+    A probe of ``options.probe_max_trials`` uniform samples looks for a fundamental matrix.
+    When its inliers are at least ``options.decisive_inlier_ratio`` of the usable matches,
+    uniform sampling has found the model (a 7-point sample of 60 % inliers is clean once in
+    36 draws) and a ranking cannot find a better one. pycolmap then estimates the geometry on
+    the matches within ``DECISIVE_REACH`` x the threshold of the probe's model, which leaves
+    the outliers out as the network's cut does. Where that is a homography, an epipolar model
+    of the probe's inliers replaces it when it explains more raw matches: COLMAP calls a
+    facade scene PLANAR and would keep only the facade's matches (:func:`prefer_full_set`
+    says the same for the network's path). The chance test applies as in :func:`decide`.
+    """
+    usable = item.pair.matches[item.valid]
+    probe = replace(options.geometry, max_num_trials=options.probe_max_trials)
+    matrix, inliers = usac_fundamental(
+        item.keypoints1, item.keypoints2, usable, probe, ranked=False
+    )
+    needed = max(options.decisive_inlier_ratio * len(usable), options.geometry.min_num_inliers)
+    if matrix is None or inliers.sum() < needed:
+        return None
+    inputs = (
+        reader.camera(item.pair.image_id1),
+        item.keypoints1,
+        reader.camera(item.pair.image_id2),
+        item.keypoints2,
+    )
+    error = sampson_error(matrix, item.keypoints1[usable[:, 0]], item.keypoints2[usable[:, 1]])
+    near = np.nan_to_num(error, nan=np.inf) < (DECISIVE_REACH * options.geometry.max_error_px) ** 2
+    candidates = [estimate_geometry(*inputs, usable[near], options.geometry)]
+    if is_homography(candidates[0]):
+        candidates.append(estimate_geometry(*inputs, usable[inliers], options.geometry))
+    verified = [g for g in candidates if is_verified(g, options.geometry)]
+    if not verified:
+        return None
+    geometry = max(verified, key=lambda g: explained_matches(g, item, options).sum())
+    return geometry if passes_chance_test(reader, item, geometry, options) else None
+
+
+def passes_chance_test(
+    reader: PairReader,
+    item: PairInput,
+    geometry: pycolmap.TwoViewGeometry | None,
+    options: VerifyOptions,
+) -> bool:
+    """Whether a geometry was found and chance could not have produced its inliers."""
+    return geometry is not None and not explained_by_chance(
         geometry,
         int(item.valid.sum()),
         reader.camera(item.pair.image_id1),
         reader.camera(item.pair.image_id2),
         options.geometry.max_error_px,
         options.max_chance_probability,
-    ):
-        return None
-    return geometry
+    )
 
 
 def has_scores(logits: np.ndarray) -> bool:
@@ -132,7 +194,9 @@ def ranked_hypothesis(
     if len(usable) < options.geometry.min_num_inliers:
         return None
     ranked = item.pair.matches[usable[np.argsort(-logits[usable], kind="stable")]]
-    inliers = prosac_fundamental_inliers(item.keypoints1, item.keypoints2, ranked, options.geometry)
+    _, inliers = usac_fundamental(
+        item.keypoints1, item.keypoints2, ranked, options.geometry, ranked=True
+    )
     if inliers.sum() < options.geometry.min_num_inliers:
         return None
     geometry = estimate_geometry(*inputs, ranked[inliers], options.geometry)

@@ -32,6 +32,14 @@ class VerifyOptions:
         max_chance_probability: a geometry whose inlier count random matches would reach with
             at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).
             1e-10 per model leaves about 1e-6 after RANSAC's 10,000 hypotheses.
+        cascade: decide a pair whose matches are mostly inliers of one model without the
+            network (:func:`scnet_sfm.verify.decide.decisive_geometry`; ``--no-cascade``
+            sends every pair through it). Those pairs take one estimation instead of a forward
+            pass and four; docs/performance.md measures both paths on real matches.
+        decisive_inlier_ratio: the cascade decides a pair when a probe's fundamental matrix
+            explains at least this share of its usable matches.
+        probe_max_trials: samples of that probe; 200 draw a clean 7-point sample from 60 %
+            inliers with probability 0.997, and a miss only sends the pair to the network.
         use_graph: run the view-graph stage once every pair is decided (``--no-graph`` turns
             it off): it rejects the pairs that the rest of the view graph contradicts.
         graph: the view-graph stage's options.
@@ -43,6 +51,9 @@ class VerifyOptions:
     prune_threshold: float = -2.0
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
     max_chance_probability: float = 1e-10
+    cascade: bool = True
+    decisive_inlier_ratio: float = 0.6
+    probe_max_trials: int = 200
     use_graph: bool = True
     graph: GraphOptions = field(default_factory=GraphOptions)
 
@@ -53,6 +64,12 @@ class VerifyOptions:
             raise ConfigError(
                 f"max_chance_probability must be in (0, 1], got {self.max_chance_probability}"
             )
+        if not 0 < self.decisive_inlier_ratio <= 1:
+            raise ConfigError(
+                f"decisive_inlier_ratio must be in (0, 1], got {self.decisive_inlier_ratio}"
+            )
+        if self.probe_max_trials < 1:
+            raise ConfigError(f"probe_max_trials must be >= 1, got {self.probe_max_trials}")
 
 
 @dataclass(frozen=True)

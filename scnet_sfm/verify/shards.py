@@ -42,7 +42,7 @@ from .options import VerifyOptions
 
 SHARDS_SUFFIX = ".scnet-sfm-shards"
 PROGRESS_NAME = "progress.json"
-_FORMAT = 1
+_FORMAT = 2
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,9 @@ class DecidedPair:
         image_id1, image_id2: the pair, in stored order.
         num_matches: its raw match count when it was verified.
         geometry: what to write; None rejects the pair.
-        scored: whether the network scored it (False: non-finite scores).
+        scored: False when the network's scores were non-finite (COLMAP's plain estimation
+            decided it).
+        decisive: whether the cascade decided it without the network.
     """
 
     image_id1: int
@@ -91,6 +93,7 @@ class DecidedPair:
     num_matches: int
     geometry: pycolmap.TwoViewGeometry | None
     scored: bool = True
+    decisive: bool = False
 
     @property
     def pair_id(self) -> int:
@@ -169,6 +172,7 @@ def write_verdicts(handle: h5py.File, verdicts: Sequence[DecidedPair], settings:
     handle["pairs"] = np.array([(v.image_id1, v.image_id2) for v in verdicts], dtype=np.int64)
     handle["num_matches"] = np.array([v.num_matches for v in verdicts], dtype=np.int64)
     handle["scored"] = np.array([v.scored for v in verdicts], dtype=bool)
+    handle["decisive"] = np.array([v.decisive for v in verdicts], dtype=bool)
     handle["config"] = np.array([int(g.config) if g else 0 for g in geometries], dtype=np.int32)
     for name in ("E", "F", "H"):
         handle[name] = np.stack([_matrix(g, name) for g in geometries])
@@ -209,6 +213,7 @@ def read_verdicts(path: Path, settings: str) -> list[DecidedPair]:
                 int(data["num_matches"][row]),
                 geometry,
                 bool(data["scored"][row]),
+                bool(data["decisive"][row]),
             )
         )
     return verdicts

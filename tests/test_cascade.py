@@ -1,0 +1,98 @@
+"""The cascade: a pair that one model already explains is decided without the network, and
+gets the geometry the network's path would give it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+from conftest import FixedCamera, facade_pair, pair_input
+
+from scnet_sfm.colmap import ColmapDatabase
+from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
+from scnet_sfm.verify.decide import decisive_geometry
+
+QUIET = VerifyRun(progress=False)
+
+
+def test_a_mostly_inlier_pair_is_decided_with_its_off_plane_inliers():
+    camera, keypoints1, keypoints2, kinds = facade_pair()  # 600 of 900 matches are true
+    geometry = decisive_geometry(
+        FixedCamera(camera), pair_input(keypoints1, keypoints2), VerifyOptions()
+    )
+    assert geometry is not None
+    assert geometry.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    inliers = np.asarray(geometry.inlier_matches)[:, 0]
+    assert (kinds[inliers] == "plane").sum() > 0.95 * 420
+    assert (kinds[inliers] == "off").sum() > 0.95 * 180
+    assert (kinds[inliers] == "outlier").sum() < 5
+
+
+def test_a_pair_with_few_inliers_is_left_to_the_network():
+    camera, keypoints1, keypoints2, _ = facade_pair()
+    options = VerifyOptions()
+    # 1,800 more outliers: 600 true matches of 2,700 (22 %), below the decisive share.
+    rng = np.random.default_rng(1)
+    noise = rng.uniform(0, 1, (1800, 4)) * [1000, 800, 1000, 800]
+    item = pair_input(np.vstack([keypoints1, noise[:, :2]]), np.vstack([keypoints2, noise[:, 2:]]))
+    assert decisive_geometry(FixedCamera(camera), item, options) is None
+    # The same pair is decisive once the share asked for is below its own.
+    lenient = VerifyOptions(decisive_inlier_ratio=0.1)
+    assert decisive_geometry(FixedCamera(camera), item, lenient) is not None
+
+
+def add_random_matches(path, pair_ids, per_match: int, seed: int = 0) -> None:
+    """``per_match`` random matches more per raw match of each pair in ``pair_ids``."""
+    rng = np.random.default_rng(seed)
+    with pycolmap.Database.open(path) as database:
+        for pair_id in pair_ids:
+            image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+            matches = np.asarray(database.read_matches(image_id1, image_id2))
+            sizes = [len(database.read_keypoints(i)) for i in (image_id1, image_id2)]
+            extra = np.column_stack([rng.integers(0, n, per_match * len(matches)) for n in sizes])
+            database.delete_matches(image_id1, image_id2)
+            diluted = np.vstack([matches, extra]).astype(np.uint32)
+            database.write_matches(image_id1, image_id2, diluted)
+
+
+def _inliers(path) -> dict[int, set[tuple[int, int]]]:
+    with ColmapDatabase(path) as db:
+        found = {}
+        for pair_id in db.pair_ids():
+            geometry = db.geometry(*pycolmap.pair_id_to_image_pair(pair_id))
+            if geometry is not None:
+                found[pair_id] = {tuple(row) for row in np.asarray(geometry.inlier_matches)}
+        return found
+
+
+def test_the_cascade_gives_the_networks_geometries_on_a_synthetic_database(
+    make_scene, tiny_weights
+):
+    """The optimization must not change results: the pairs it decides get the inliers the
+    network's path gives them, the others exactly what the network decides."""
+    fast = make_scene("fast.db", images_per_camera=4)
+    full = make_scene("full.db", images_per_camera=4)
+    for scene in (fast, full):  # every other pair far below the decisive share
+        add_random_matches(scene.database_path, list(scene.true_inliers)[::2], per_match=3)
+    scored = []
+
+    def on_pair(item, logits, geometry):
+        if logits is not None:
+            scored.append(item.pair.pair_id)
+
+    options = VerifyOptions(weights=tiny_weights, use_graph=False)
+    fast_report = verify_database(fast.database_path, options, QUIET, on_pair=on_pair)
+    without = VerifyOptions(weights=tiny_weights, use_graph=False, cascade=False)
+    full_report = verify_database(full.database_path, without, QUIET)
+    assert full_report.pairs_decisive == 0
+    assert len(scored) == fast_report.pairs_total - fast_report.pairs_decisive
+    assert fast_report.pairs_decisive == len(scored) == fast_report.pairs_total // 2
+    fast_inliers, full_inliers = _inliers(fast.database_path), _inliers(full.database_path)
+    assert fast_inliers.keys() == full_inliers.keys() == fast.true_inliers.keys()
+    for pair_id, truth in fast.true_inliers.items():
+        truth = {tuple(row) for row in truth}
+        mine, theirs = fast_inliers[pair_id], full_inliers[pair_id]
+        if pair_id in scored:
+            assert mine == theirs, pair_id
+        else:
+            assert len(mine & theirs) >= 0.97 * len(mine | theirs), pair_id
+            assert len(mine & truth) >= 0.97 * len(mine), pair_id
