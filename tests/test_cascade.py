@@ -9,17 +9,18 @@ from conftest import FixedCamera, facade_pair, pair_input
 
 from scnet_sfm.colmap import ColmapDatabase
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
-from scnet_sfm.verify.decide import decisive_geometry
+from scnet_sfm.verify.decide import decide_without_network
 
 QUIET = VerifyRun(progress=False)
 
 
 def test_a_mostly_inlier_pair_is_decided_with_its_off_plane_inliers():
     camera, keypoints1, keypoints2, kinds = facade_pair()  # 600 of 900 matches are true
-    geometry = decisive_geometry(
+    verdict = decide_without_network(
         FixedCamera(camera), pair_input(keypoints1, keypoints2), VerifyOptions()
     )
-    assert geometry is not None
+    assert verdict is not None and verdict.geometry is not None
+    geometry = verdict.geometry
     assert geometry.config == pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
     inliers = np.asarray(geometry.inlier_matches)[:, 0]
     assert (kinds[inliers] == "plane").sum() > 0.95 * 420
@@ -34,10 +35,32 @@ def test_a_pair_with_few_inliers_is_left_to_the_network():
     rng = np.random.default_rng(1)
     noise = rng.uniform(0, 1, (1800, 4)) * [1000, 800, 1000, 800]
     item = pair_input(np.vstack([keypoints1, noise[:, :2]]), np.vstack([keypoints2, noise[:, 2:]]))
-    assert decisive_geometry(FixedCamera(camera), item, options) is None
+    assert decide_without_network(FixedCamera(camera), item, options) is None
     # The same pair is decisive once the share asked for is below its own.
     lenient = VerifyOptions(decisive_inlier_ratio=0.1)
-    assert decisive_geometry(FixedCamera(camera), item, lenient) is not None
+    assert decide_without_network(FixedCamera(camera), item, lenient).geometry is not None
+
+
+def test_a_pair_too_small_for_any_model_is_rejected_without_the_network():
+    camera, keypoints1, keypoints2, kinds = facade_pair()
+    rng = np.random.default_rng(2)
+    noise = rng.uniform(0, 1, (25, 4)) * [1000, 800, 1000, 800]
+    # 25 unrelated matches: no fundamental matrix explains 15 of them.
+    verdict = decide_without_network(
+        FixedCamera(camera), pair_input(noise[:, :2], noise[:, 2:]), VerifyOptions()
+    )
+    assert verdict is not None and verdict.geometry is None
+    # 16 true matches among 25 can hold a verified model: the pair is not thrown away.
+    true = np.flatnonzero(kinds == "off")[:16]
+    item = pair_input(
+        np.vstack([keypoints1[true], noise[16:, :2]]), np.vstack([keypoints2[true], noise[16:, 2:]])
+    )
+    verdict = decide_without_network(FixedCamera(camera), item, VerifyOptions())
+    assert verdict is None or verdict.geometry is not None
+    # Past what the probe can rule out (60 unrelated matches), the network decides.
+    many = rng.uniform(0, 1, (60, 4)) * [1000, 800, 1000, 800]
+    item = pair_input(many[:, :2], many[:, 2:])
+    assert decide_without_network(FixedCamera(camera), item, VerifyOptions()) is None
 
 
 def add_random_matches(path, pair_ids, per_match: int, seed: int = 0) -> None:

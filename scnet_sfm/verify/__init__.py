@@ -61,7 +61,7 @@ from ..errors import ConfigError, DatabaseError
 from ..inputs import MIN_CORRESPONDENCES, PairInput, PairReader, batches, lookahead
 from ..stages import quiet_colmap
 from . import distributed
-from .decide import decide, decisive_geometry, has_scores
+from .decide import decide, decide_without_network, has_scores
 from .graph import (
     GraphDecision,
     GraphOptions,
@@ -143,7 +143,7 @@ class VerifyReport:
             f"{self.seconds:.1f} s, {self.pairs_per_second:.1f} pairs/s"
             + (
                 f"; {self.pairs_decisive} decided without the network (one model explains "
-                "most of their matches)"
+                "most of their matches, or too few matches for any)"
                 if self.pairs_decisive
                 else ""
             )
@@ -594,11 +594,11 @@ def verify_view_graph(
 
 def probe_chunk(pool: ThreadPoolExecutor, reader, chunk, options):
     """Read one batch and start the cascade's decisions of its pairs in the pool
-    (:func:`scnet_sfm.verify.decide.decisive_geometry`); returns what :func:`submit_chunk`
-    needs. Pairs too small to score are left out: they are rejected."""
+    (:func:`scnet_sfm.verify.decide.decide_without_network`); returns what
+    :func:`submit_chunk` needs. Pairs too small to score are left out: they are rejected."""
     inputs = [reader.read(p) for p in chunk if len(p.matches) >= MIN_CORRESPONDENCES]
     probes = [
-        pool.submit(decisive_geometry, reader, item, options) if options.cascade else None
+        pool.submit(decide_without_network, reader, item, options) if options.cascade else None
         for item in inputs
     ]
     return chunk, inputs, probes
@@ -612,13 +612,13 @@ def submit_chunk(pool: ThreadPoolExecutor, model, reader, probed, device, option
     estimation is seeded, so results do not depend on the thread count or on the overlap).
     """
     chunk, inputs, probes = probed
-    decisive = [probe.result() if probe is not None else None for probe in probes]
-    undecided = [item for item, geometry in zip(inputs, decisive, strict=True) if geometry is None]
+    verdicts = [probe.result() if probe is not None else None for probe in probes]
+    undecided = [item for item, verdict in zip(inputs, verdicts, strict=True) if verdict is None]
     scores = iter(predict_logits(model, undecided, device) if undecided else [])
     outcomes = []
-    for item, geometry in zip(inputs, decisive, strict=True):
-        if geometry is not None:
-            outcomes.append((item, None, geometry))
+    for item, verdict in zip(inputs, verdicts, strict=True):
+        if verdict is not None:
+            outcomes.append((item, None, verdict.geometry))
         else:
             logits = next(scores)
             outcomes.append((item, logits, pool.submit(decide, reader, item, logits, options)))

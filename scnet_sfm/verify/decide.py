@@ -1,15 +1,16 @@
 """The per-pair decision: inliers and geometry from SC-Net's logits, or None (rejected).
 
-A pair whose matches are mostly inliers of one model is decided before the network runs
-(:func:`decisive_geometry`): there uniform sampling finds the model at once and the network's
-ranking has nothing to add, so only the other pairs cost a forward pass.
+A pair whose matches are mostly inliers of one model, or too few to hold any model COLMAP
+would keep, is decided before the network runs (:func:`decide_without_network`): there the
+network's ranking has nothing to add, so only the other pairs cost a forward pass.
 
 Pure per pair: it reads nothing but its arguments, so tests call it without a database.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pycolmap
@@ -35,6 +36,22 @@ PLANAR_AGREEMENT = 0.9
 # probe model puts just past the threshold, and it leaves the outliers out, as the network's
 # cut would (docs/performance.md measures it against the network's path).
 DECISIVE_REACH = 2.0
+# A pair whose best fundamental matrix explains fewer than this share of COLMAP's 15 inliers
+# cannot be verified by any path; the share leaves room for OpenCV's and pycolmap's residuals
+# to disagree at the threshold (on 596 real pairs of at most 60 matches, every pair verified
+# by either COLMAP or the network's path had a probe of at least 0.87 x 15 inliers).
+HOPELESS_SHARE = 0.8
+# Chance of missing a model of the minimum inlier count that a hopeless verdict accepts.
+HOPELESS_MISS_PROBABILITY = 1e-3
+# Matches of a minimal sample of the probe's fundamental matrix (7-point).
+_SAMPLE_SIZE = 7
+
+
+@dataclass(frozen=True)
+class Decided:
+    """A verdict the cascade reached without the network; ``geometry`` None rejects the pair."""
+
+    geometry: pycolmap.TwoViewGeometry | None
 
 
 def decide(
@@ -52,30 +69,67 @@ def decide(
     return geometry if passes_chance_test(reader, item, geometry, options) else None
 
 
-def decisive_geometry(
+def decide_without_network(
     reader: PairReader, item: PairInput, options: VerifyOptions
-) -> pycolmap.TwoViewGeometry | None:
-    """The geometry of a pair whose matches are mostly inliers, decided without the network;
-    None when the pair needs the network (:func:`decide`).
+) -> Decided | None:
+    """The cascade's verdict on a pair that needs no network, or None when it does.
 
-    A probe of ``options.probe_max_trials`` uniform samples looks for a fundamental matrix.
-    When its inliers are at least ``options.decisive_inlier_ratio`` of the usable matches,
-    uniform sampling has found the model (a 7-point sample of 60 % inliers is clean once in
-    36 draws) and a ranking cannot find a better one. pycolmap then estimates the geometry on
-    the matches within ``DECISIVE_REACH`` x the threshold of the probe's model, which leaves
-    the outliers out as the network's cut does. Where that is a homography, an epipolar model
-    of the probe's inliers replaces it when it explains more raw matches: COLMAP calls a
-    facade scene PLANAR and would keep only the facade's matches (:func:`prefer_full_set`
-    says the same for the network's path). The chance test applies as in :func:`decide`.
+    A probe of uniform samples looks for a fundamental matrix of all usable matches. When its
+    inliers are at least ``options.decisive_inlier_ratio`` of them, uniform sampling has found
+    the model (a 7-point sample of 60 % inliers is clean once in 36 draws) and a ranking
+    cannot find a better one: :func:`decisive_geometry`. When the pair has so few matches that
+    the probe can afford the samples that would find any model of COLMAP's minimum inlier
+    count (a clean 7-point sample of 15 among 25 matches comes within 244 draws with
+    probability 1 - 1e-3, among 40 within 6,621) and its best model stays below
+    ``HOPELESS_SHARE`` of that count, no path can verify the pair: it is rejected (unrelated
+    photos that kept a few ratio-test matches). Otherwise the network decides.
     """
     usable = item.pair.matches[item.valid]
-    probe = replace(options.geometry, max_num_trials=options.probe_max_trials)
+    floor = options.geometry.min_num_inliers
+    to_rule_out = _trials_to_find(floor, len(usable), HOPELESS_MISS_PROBABILITY)
+    can_rule_out = to_rule_out <= options.geometry.max_num_trials
+    trials = max(options.probe_max_trials, to_rule_out if can_rule_out else 0)
+    probe = replace(options.geometry, max_num_trials=trials)
     matrix, inliers = usac_fundamental(
         item.keypoints1, item.keypoints2, usable, probe, ranked=False
     )
-    needed = max(options.decisive_inlier_ratio * len(usable), options.geometry.min_num_inliers)
-    if matrix is None or inliers.sum() < needed:
+    if can_rule_out and inliers.sum() < HOPELESS_SHARE * floor:
+        return Decided(None)
+    if matrix is None or inliers.sum() < max(options.decisive_inlier_ratio * len(usable), floor):
         return None
+    geometry = decisive_geometry(reader, item, matrix, inliers, options)
+    return None if geometry is None else Decided(geometry)
+
+
+def _trials_to_find(inliers: int, matches: int, miss: float) -> int:
+    """Uniform minimal samples that draw a clean one from ``inliers`` of ``matches`` with
+    probability 1 - ``miss``; 0 when there are fewer matches than ``inliers`` (no model can
+    have that many)."""
+    if matches < inliers:
+        return 0
+    clean = (inliers / matches) ** _SAMPLE_SIZE
+    return 1 if clean >= 1 else math.ceil(math.log(miss) / math.log1p(-clean))
+
+
+def decisive_geometry(
+    reader: PairReader,
+    item: PairInput,
+    matrix: np.ndarray,
+    inliers: np.ndarray,
+    options: VerifyOptions,
+) -> pycolmap.TwoViewGeometry | None:
+    """The geometry of a pair whose probe (fundamental ``matrix``, ``inliers`` over the usable
+    matches) explains most of its matches; None when pycolmap finds none that passes, and
+    the network decides.
+
+    pycolmap estimates the geometry on the matches within ``DECISIVE_REACH`` x the threshold
+    of the probe's model, which leaves the outliers out as the network's cut does. Where that
+    is a homography, an epipolar model of the probe's inliers replaces it when it explains
+    more raw matches: COLMAP calls a facade scene PLANAR and would keep only the facade's
+    matches (:func:`prefer_full_set` says the same for the network's path). The chance test
+    applies as in :func:`decide`.
+    """
+    usable = item.pair.matches[item.valid]
     inputs = (
         reader.camera(item.pair.image_id1),
         item.keypoints1,

@@ -32,9 +32,10 @@ class VerifyOptions:
         max_chance_probability: a geometry whose inlier count random matches would reach with
             at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).
             1e-10 per model leaves about 1e-6 after RANSAC's 10,000 hypotheses.
-        cascade: decide a pair whose matches are mostly inliers of one model without the
-            network (:func:`scnet_sfm.verify.decide.decisive_geometry`; ``--no-cascade``
-            sends every pair through it). Those pairs take one estimation instead of a forward
+        cascade: decide without the network a pair whose matches are mostly inliers of one
+            model, or too few to hold any model of ``geometry.min_num_inliers``
+            (:func:`scnet_sfm.verify.decide.decide_without_network`; ``--no-cascade`` sends
+            every pair through it). Those pairs take one estimation instead of a forward
             pass and four; docs/performance.md measures both paths on real matches.
         decisive_inlier_ratio: the cascade decides a pair when a probe's fundamental matrix
             explains at least this share of its usable matches.
