@@ -180,8 +180,8 @@ def usac_fundamental(
         ranked: PROSAC over ``matches`` in their order, else uniform sampling.
 
     Returns:
-        (F, inliers): the (3, 3) matrix, None when no model was found, and an (M,) bool mask
-        over ``matches`` (all False without a model).
+        (F, inliers): the (3, 3) matrix, None when no model was found (or OpenCV failed to
+        look), and an (M,) bool mask over ``matches`` (all False without a model).
     """
     options = options or GeometryOptions()
     points1 = as_points(points1, "points1")
@@ -200,7 +200,15 @@ def usac_fundamental(
     # OpenCV's generator is seeded per call; -1 (COLMAP's clock seed) maps to a fresh draw.
     seed = options.random_seed if options.random_seed >= 0 else np.random.randint(2**31 - 1)
     params.randomGeneratorState = seed
-    matrix, mask = cv2.findFundamentalMat(points1[matches[:, 0]], points2[matches[:, 1]], params)
+    try:
+        matrix, mask = cv2.findFundamentalMat(
+            points1[matches[:, 0]], points2[matches[:, 1]], params
+        )
+    except cv2.error:
+        # OpenCV 5.1's USAC asserts on an empty model inside its local optimization for some
+        # samples of near-degenerate sets (one seed of one rendered pair of 34 matches): it
+        # found no model, which is what None says.
+        return None, found
     if matrix is None or mask is None or matrix.shape != (3, 3):
         return None, found
     return matrix, mask.ravel().astype(bool)

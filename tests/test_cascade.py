@@ -119,3 +119,18 @@ def test_the_cascade_gives_the_networks_geometries_on_a_synthetic_database(
         else:
             assert len(mine & theirs) >= 0.97 * len(mine | theirs), pair_id
             assert len(mine & truth) >= 0.97 * len(mine), pair_id
+
+
+def test_a_failed_probe_leaves_the_pair_to_the_network(monkeypatch):
+    """OpenCV's USAC can assert inside its local optimization on near-degenerate samples; that
+    is no evidence against the pair, so it must not be rejected for it."""
+    import cv2
+
+    def failing(*args):
+        raise cv2.error("setModelParameters: !model.empty()")
+
+    camera, _, _, _ = facade_pair()
+    noise = np.random.default_rng(3).uniform(0, 1, (25, 4)) * [1000, 800, 1000, 800]
+    item = pair_input(noise[:, :2], noise[:, 2:])  # would be rejected as hopeless
+    monkeypatch.setattr(cv2, "findFundamentalMat", failing)
+    assert decide_without_network(FixedCamera(camera), item, VerifyOptions()) is None

@@ -93,9 +93,11 @@ def decide_without_network(
     matrix, inliers = usac_fundamental(
         item.keypoints1, item.keypoints2, usable, probe, ranked=False
     )
+    if matrix is None:  # with at least 8 matches a model is always found: the probe failed
+        return None
     if can_rule_out and inliers.sum() < HOPELESS_SHARE * floor:
         return Decided(None)
-    if matrix is None or inliers.sum() < max(options.decisive_inlier_ratio * len(usable), floor):
+    if inliers.sum() < max(options.decisive_inlier_ratio * len(usable), floor):
         return None
     geometry = decisive_geometry(reader, item, matrix, inliers, options)
     return None if geometry is None else Decided(geometry)
