@@ -292,3 +292,16 @@ def pair_input(keypoints1, keypoints2):
     return PairInput(
         pair, np.zeros((count, 4), np.float32), np.ones(count, bool), keypoints1, keypoints2
     )
+
+
+def written_inliers(path: Path) -> dict[int, set[tuple[int, int]]]:
+    """The inlier matches of every pair with a stored geometry, as sets of (i, j)."""
+    from scnet_sfm.colmap import ColmapDatabase
+
+    with ColmapDatabase(path) as db:
+        result = {}
+        for pair_id in db.pair_ids():
+            geometry = db.geometry(*pycolmap.pair_id_to_image_pair(pair_id))
+            if geometry is not None:
+                result[pair_id] = {tuple(r) for r in np.asarray(geometry.inlier_matches)}
+        return result

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pycolmap
-from conftest import FixedCamera, facade_pair, pair_input
+from conftest import FixedCamera, facade_pair, pair_input, written_inliers
 
-from scnet_sfm.colmap import ColmapDatabase
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
 from scnet_sfm.verify.decide import decide_without_network
 
@@ -77,16 +76,6 @@ def add_random_matches(path, pair_ids, per_match: int, seed: int = 0) -> None:
             database.write_matches(image_id1, image_id2, diluted)
 
 
-def _inliers(path) -> dict[int, set[tuple[int, int]]]:
-    with ColmapDatabase(path) as db:
-        found = {}
-        for pair_id in db.pair_ids():
-            geometry = db.geometry(*pycolmap.pair_id_to_image_pair(pair_id))
-            if geometry is not None:
-                found[pair_id] = {tuple(row) for row in np.asarray(geometry.inlier_matches)}
-        return found
-
-
 def test_the_cascade_gives_the_networks_geometries_on_a_synthetic_database(
     make_scene, tiny_weights
 ):
@@ -109,7 +98,8 @@ def test_the_cascade_gives_the_networks_geometries_on_a_synthetic_database(
     assert full_report.pairs_decisive == 0
     assert len(scored) == fast_report.pairs_total - fast_report.pairs_decisive
     assert fast_report.pairs_decisive == len(scored) == fast_report.pairs_total // 2
-    fast_inliers, full_inliers = _inliers(fast.database_path), _inliers(full.database_path)
+    fast_inliers = written_inliers(fast.database_path)
+    full_inliers = written_inliers(full.database_path)
     assert fast_inliers.keys() == full_inliers.keys() == fast.true_inliers.keys()
     for pair_id, truth in fast.true_inliers.items():
         truth = {tuple(row) for row in truth}

@@ -13,7 +13,14 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import FixedCamera, facade_pair, pair_input, start_verify, wait_for_journal_lines
+from conftest import (
+    FixedCamera,
+    facade_pair,
+    pair_input,
+    start_verify,
+    wait_for_journal_lines,
+    written_inliers,
+)
 
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, journal_path
@@ -30,16 +37,6 @@ def digest(path: Path) -> str:
 def run_cli(*args: str):
     result = CliRunner().invoke(main, [str(a) for a in args])
     return result
-
-
-def written_inliers(path: Path) -> dict[int, set[tuple[int, int]]]:
-    with ColmapDatabase(path) as db:
-        result = {}
-        for pair_id in db.pair_ids():
-            geometry = db.geometry(*pycolmap.pair_id_to_image_pair(pair_id))
-            if geometry is not None:
-                result[pair_id] = {tuple(r) for r in np.asarray(geometry.inlier_matches)}
-        return result
 
 
 def raw_matches(path: Path) -> dict[int, bytes]:

@@ -9,9 +9,10 @@ writes into the database holds its run lock (:mod:`scnet_sfm.colmap.lock`), and 
 to ``<database>.bak`` before its first write unless an earlier run's backup of the original
 is there; a run with nothing to do writes nothing, not even a backup.
 
-A pair whose matches are mostly inliers of one model is decided first, without the network
-(the cascade, :func:`scnet_sfm.verify.decide.decisive_geometry`; ``cascade=False`` turns it
-off); the network scores the others.
+A pair whose matches are mostly inliers of one model, or too few to hold any model COLMAP
+would keep, is decided first, without the network (the cascade,
+:func:`scnet_sfm.verify.decide.decide_without_network`; ``cascade=False`` turns it off); the
+network scores the others.
 
 Inlier modes:
 - ``threshold``: the paper's rule, logit > ``logit_threshold``; pycolmap then estimates E / F / H

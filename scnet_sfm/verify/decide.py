@@ -38,8 +38,8 @@ PLANAR_AGREEMENT = 0.9
 DECISIVE_REACH = 2.0
 # A pair whose best fundamental matrix explains fewer than this share of COLMAP's 15 inliers
 # cannot be verified by any path; the share leaves room for OpenCV's and pycolmap's residuals
-# to disagree at the threshold (on 596 real pairs of at most 60 matches, every pair verified
-# by either COLMAP or the network's path had a probe of at least 0.87 x 15 inliers).
+# to disagree at the threshold (docs/verification.md: the probes of the pairs either path
+# verified).
 HOPELESS_SHARE = 0.8
 # Chance of missing a model of the minimum inlier count that a hopeless verdict accepts.
 HOPELESS_MISS_PROBABILITY = 1e-3
