@@ -3,10 +3,14 @@ gets the geometry the network's path would give it."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pycolmap
+from click.testing import CliRunner
 from conftest import FixedCamera, facade_pair, pair_input, written_inliers
 
+from scnet_sfm.cli import main
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
 from scnet_sfm.verify.decide import decide_without_network
 
@@ -124,3 +128,18 @@ def test_a_failed_probe_leaves_the_pair_to_the_network(monkeypatch):
     item = pair_input(noise[:, :2], noise[:, 2:])  # would be rejected as hopeless
     monkeypatch.setattr(cv2, "findFundamentalMat", failing)
     assert decide_without_network(FixedCamera(camera), item, VerifyOptions()) is None
+
+
+def test_cli_cascade_flag_and_summary(synthetic_scene, tiny_weights, tmp_path):
+    def verify(*flags):
+        args = ["verify", synthetic_scene.database_path, "--weights", tiny_weights, *flags]
+        return CliRunner().invoke(main, [str(a) for a in args])
+
+    counts = {}
+    for flag in ("--cascade", "--no-cascade"):
+        result = verify(flag, "--output", tmp_path / f"{flag}.db", "--json")
+        assert result.exit_code == 0, result.output
+        counts[flag] = json.loads(result.stdout)["pairs_decisive"]
+    assert counts == {"--cascade": len(synthetic_scene.true_inliers), "--no-cascade": 0}
+    result = verify("--dry-run")
+    assert "decided without the network" in result.output
