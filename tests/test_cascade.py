@@ -7,10 +7,12 @@ import json
 
 import numpy as np
 import pycolmap
+import pytest
 from click.testing import CliRunner
 from conftest import FixedCamera, facade_pair, pair_input, written_inliers
 
 from scnet_sfm.cli import main
+from scnet_sfm.errors import ConfigError
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database
 from scnet_sfm.verify.decide import decide_without_network
 
@@ -143,3 +145,11 @@ def test_cli_cascade_flag_and_summary(synthetic_scene, tiny_weights, tmp_path):
     assert counts == {"--cascade": len(synthetic_scene.true_inliers), "--no-cascade": 0}
     result = verify("--dry-run")
     assert "decided without the network" in result.output
+
+
+def test_cascade_options_are_checked():
+    bad_values = ({"decisive_inlier_ratio": 0.0}, {"decisive_inlier_ratio": 1.5})
+    for bad in (*bad_values, {"probe_max_trials": 0}):
+        with pytest.raises(ConfigError):
+            VerifyOptions(**bad)
+    assert VerifyOptions(decisive_inlier_ratio=1.0).decisive_inlier_ratio == 1.0
