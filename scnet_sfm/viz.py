@@ -335,16 +335,15 @@ class PairLogger:
         points2 = item.keypoints2[pair.matches[:, 1]] * scale2 + offset
         ends = np.stack([points1, points2], axis=1)
         inliers = inlier_mask(pair.matches, geometry)
+        verdict = "rejected" if geometry is None else _config_name(geometry)
         if logits is None:  # decided by the cascade: no scores to label or count
             labels = np.full(len(inliers), "no score")
             counts = np.zeros(len(LOGIT_BIN_CENTERS), dtype=np.int64)
+            verdict += ", decided without the network"
         else:
             labels, counts = np.char.mod("%.2f", logits), logit_histogram(logits)
         drawn = self._log_matches(ends, inliers, labels)
         stream.log("verify/scores/pair", rr.BarChart(counts, abscissa=LOGIT_BIN_CENTERS))
-        verdict = "rejected" if geometry is None else _config_name(geometry)
-        if logits is None:
-            verdict += ", decided without the network"
         stream.log(
             "verify/info",
             rr.TextDocument(

@@ -633,12 +633,10 @@ def collect_chunk(submitted, on_pair) -> list[DecidedPair]:
     chunk, outcomes = submitted
     decided = {}
     for item, logits, outcome in outcomes:
-        if logits is None:
-            geometry, verdict = outcome, (outcome, True, True)
-        else:
-            geometry = outcome.result()
-            verdict = geometry, has_scores(logits), False
-        decided[item.pair.pair_id] = verdict
+        by_cascade = logits is None  # outcome: the cascade's geometry, else a decide() future
+        geometry = outcome if by_cascade else outcome.result()
+        scored = by_cascade or has_scores(logits)
+        decided[item.pair.pair_id] = geometry, scored, by_cascade
         if on_pair is not None:
             on_pair(item, logits, geometry)
     return [

@@ -132,12 +132,7 @@ def decisive_geometry(
     applies as in :func:`decide`.
     """
     usable = item.pair.matches[item.valid]
-    inputs = (
-        reader.camera(item.pair.image_id1),
-        item.keypoints1,
-        reader.camera(item.pair.image_id2),
-        item.keypoints2,
-    )
+    inputs = estimation_inputs(reader, item)
     error = sampson_error(matrix, item.keypoints1[usable[:, 0]], item.keypoints2[usable[:, 1]])
     near = np.nan_to_num(error, nan=np.inf) < (DECISIVE_REACH * options.geometry.max_error_px) ** 2
     candidates = [estimate_geometry(*inputs, usable[near], options.geometry)]
@@ -167,6 +162,13 @@ def passes_chance_test(
     )
 
 
+def estimation_inputs(reader: PairReader, item: PairInput) -> tuple:
+    """(camera1, keypoints1, camera2, keypoints2): what every estimation of the pair starts
+    with (:func:`scnet_sfm.two_view.estimate_geometry`'s first four arguments)."""
+    camera1, camera2 = reader.camera(item.pair.image_id1), reader.camera(item.pair.image_id2)
+    return camera1, item.keypoints1, camera2, item.keypoints2
+
+
 def has_scores(logits: np.ndarray) -> bool:
     """Whether every logit is finite. Absurd input (keypoints at 1e30) makes the network answer
     NaN, which would compare false with every cut and order PROSAC's samples at random."""
@@ -177,13 +179,10 @@ def unguided_geometry(
     reader: PairReader, item: PairInput, options: VerifyOptions
 ) -> pycolmap.TwoViewGeometry | None:
     """COLMAP's own estimation on all the pair's usable matches, or None when it fails."""
-    cameras = (reader.camera(item.pair.image_id1), reader.camera(item.pair.image_id2))
     matches = item.pair.matches[item.valid]
     if len(matches) < options.geometry.min_num_inliers:
         return None
-    geometry = estimate_geometry(
-        cameras[0], item.keypoints1, cameras[1], item.keypoints2, matches, options.geometry
-    )
+    geometry = estimate_geometry(*estimation_inputs(reader, item), matches, options.geometry)
     return geometry if is_verified(geometry, options.geometry) else None
 
 
@@ -197,8 +196,7 @@ def estimate_pair(
     :func:`pruned_hypothesis` and :func:`ranked_hypothesis`), the one that explains more raw
     matches, which is how RANSAC itself ranks models.
     """
-    cameras = (reader.camera(item.pair.image_id1), reader.camera(item.pair.image_id2))
-    inputs = (cameras[0], item.keypoints1, cameras[1], item.keypoints2)
+    inputs = estimation_inputs(reader, item)
     if options.mode == "threshold":
         keep = (logits > options.logit_threshold) & item.valid
         if keep.sum() < options.geometry.min_num_inliers:
