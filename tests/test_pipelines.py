@@ -71,3 +71,22 @@ def test_a_user_error_is_one_line_without_a_traceback(tmp_path):
     missing = run_pipeline("train_small.py", str(tmp_path / "out"), str(tmp_path / "none.yaml"))
     assert missing.returncode == 1 and "Traceback" not in missing.stderr
     assert "none.yaml" in missing.stderr
+
+
+def test_logit_sweep_prints_the_model_cards_measures(synthetic_scene, tiny_weights, tmp_path):
+    model = tmp_path / "sparse"
+    model.mkdir()
+    synthetic_scene.reconstruction.write(str(model))
+    table = tmp_path / "sweep.md"
+    scene = f"synthetic={synthetic_scene.database_path}:{model}"
+    args = ["--scene", scene, "--weights", str(tiny_weights), "--output", str(table)]
+    result = run_pipeline("logit_sweep.py", *args)
+    assert result.returncode == 0, result.stderr
+    row = table.read_text().splitlines()[-1].strip("|").split("|")
+    name, weights, best_f, _, f_at_zero, kept, true = (cell.strip() for cell in row)
+    assert (name, weights) == ("synthetic", tiny_weights.stem)
+    assert 0 < float(f_at_zero) <= float(best_f) <= 1
+    assert 0 < float(kept.rstrip(" %")) <= 100
+    assert 60 <= float(true.rstrip(" %")) <= 80  # the scene's matches are 70 % inliers
+    bad = run_pipeline("logit_sweep.py", "--scene", "no-colon", "--weights", str(tiny_weights))
+    assert bad.returncode == 2 and "NAME=RAW.db:GT" in bad.stderr
