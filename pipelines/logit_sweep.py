@@ -62,15 +62,12 @@ def parse_scene(text: str) -> tuple[str, Path, Path]:
     return name, Path(raw), Path(gt)
 
 
+WEIGHTS_FILE = click.Path(dir_okay=False, exists=True, path_type=Path)
+
+
 @click.command()
 @click.option("--scene", "scenes", multiple=True, required=True, help="NAME=RAW.db:GT")
-@click.option(
-    "--weights",
-    "weights",
-    multiple=True,
-    required=True,
-    type=click.Path(dir_okay=False, exists=True, path_type=Path),
-)
+@click.option("--weights", multiple=True, required=True, type=WEIGHTS_FILE, help="repeatable")
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
 @click.option("--output", type=click.Path(dir_okay=False, path_type=Path), default=None)
 def main(scenes, weights, device, output) -> None:
