@@ -11,10 +11,10 @@ package has them, else a randomly initialized model: the network's cost does not
 weights). Peak RSS is measured in a fresh subprocess per run, so it is that run's own.
 ``--database NAME=PATH`` adds real raw-match databases (e.g. bench_graph's ratio and MNN
 databases of Strecha): pairs/s of COLMAP and of verify with each of ``--real-presets``, the
-share of pairs the cascade decided without the network, and verify's start-up (interpreter and
-imports; the run's own time includes loading the weights). ``--ranks N`` times
-``torchrun --nproc-per-node N`` with one thread per rank against one process with one thread,
-on the ``--pairs`` database and on each ``--database``.
+share of pairs the cascade decided without the network, and verify's start-up (interpreter,
+imports and loading the weights; pairs/s leave it out, as they leave out COLMAP's imports).
+``--ranks N`` times ``torchrun --nproc-per-node N`` with one thread per rank against one
+process with one thread, on the ``--pairs`` database and on each ``--database``.
 ``--device cuda`` runs SC-Net on the GPU in every verify row (the network of one batch overlaps
 the CPU estimation of the previous one) and adds the GPU's peak memory; the table is the same.
 """
@@ -100,9 +100,11 @@ def run_method(method: str, database: Path, weights: str | None, device: str) ->
             VerifyRun(device=device, backup=False, progress=False),
         )
         pairs = report.pairs_verified + report.pairs_rejected
+    # Loading the weights is start-up (``measure`` adds it there), not throughput.
+    loading = 0.0 if method == "colmap" else report.network_seconds
     return {
         "decisive": None if method == "colmap" else report.pairs_decisive,
-        "seconds": time.perf_counter() - start,
+        "seconds": time.perf_counter() - start - loading,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "pairs": pairs,
         # verify runs the view-graph stage by default; its share of the time (issue 13).
@@ -135,7 +137,7 @@ def measure(method: str, source: Path, work: Path, weights: Path | None, device:
     start = time.perf_counter()
     result = subprocess.run(args, capture_output=True, text=True, check=True)
     measured = json.loads(result.stdout.strip().splitlines()[-1])
-    # What the run's own timer misses: interpreter start-up and imports.
+    # What the timed run leaves out: interpreter start-up, imports and loading the weights.
     measured["startup_seconds"] = time.perf_counter() - start - measured["seconds"]
     return measured
 

@@ -100,6 +100,8 @@ def test_cli_verify_json_summary_and_output_copy(synthetic_scene, tiny_weights, 
     summary = json.loads(result.stdout)
     assert summary["pairs_verified"] == len(synthetic_scene.true_inliers)
     assert summary["pairs_per_second"] > 0
+    # Loading the weights is timed apart (start-up), inside the run's seconds.
+    assert 0 < summary["network_seconds"] < summary["seconds"]
     assert digest(synthetic_scene.database_path) == before  # the input is untouched
     assert len(written_inliers(out)) == len(synthetic_scene.true_inliers)
 

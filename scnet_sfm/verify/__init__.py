@@ -124,6 +124,8 @@ class VerifyReport:
     graph_rejected: int = 0
     graph_reverified: int = 0
     graph_seconds: float = 0.0
+    # Choosing the device and loading the weights: start-up, which a throughput leaves out.
+    network_seconds: float = 0.0
     shard: str | None = None
     pairs_pending: int = 0
     shard_stale: int = 0
@@ -292,8 +294,10 @@ def verify_database(
     start = time.perf_counter()
     with start_run(path, run):
         check_inputs(path)
+        loading = time.perf_counter()
         device = resolve_device(run.device)
         model = load_model(options.weights, device)
+        network_seconds = time.perf_counter() - loading
         pair_ids, todo = pending_pair_ids(path, run.overwrite)
         # The stage runs after any new verdict, and after a run that ended before it did.
         graph_due = options.use_graph and (bool(todo) or not colmap.graph_is_current(path))
@@ -301,7 +305,7 @@ def verify_database(
         with open_target(path, run, writes) as target:
             report = target_report(path, target, run, options)
             report.pairs_total, report.pairs_skipped = len(pair_ids), len(pair_ids) - len(todo)
-            report.device = str(device)
+            report.device, report.network_seconds = str(device), network_seconds
             if run.overwrite and not run.dry_run:
                 colmap.reset_journal(target.path)
             if writes:
