@@ -43,7 +43,8 @@ def sweep_row(scene: str, raw: Path, gt_path: Path, weights: Path, device: str) 
     best = int(np.argmax(sweep.mean_pair_f_score))
     at_zero = sweep.thresholds.index(0.0)
     scored = [pair_id for pair_id in logits if pair_id in truths]
-    kept = sum(int((logits[p] > VerifyOptions().prune_threshold).sum()) for p in scored)
+    cut = VerifyOptions().prune_threshold
+    kept = sum(int((logits[p] > cut).sum()) for p in scored)
     true = sum(int(truths[p].labels.sum()) for p in scored)
     total = sum(len(logits[p]) for p in scored)
     return (
