@@ -12,7 +12,10 @@ of :data:`METHODS` on a fresh copy:
 - ``scnet``: ``verify_database`` pairwise (``use_graph=False``);
 - ``scnet+graph``: ``verify_database`` with the view-graph stage (``use_graph=True``);
 - ``colmap+graph``: COLMAP's verification, then ``verify_view_graph``: what the stage gives
-  COLMAP alone.
+  COLMAP alone;
+- ``oracle``: COLMAP's verification less every pair the labels call wrong or not true
+  (:func:`keep_true_pairs`): what a perfect graph stage would leave, the reference of the
+  mappers' camera errors.
 
 Figures (:class:`MethodResult`), pair labels by scene kind:
 
@@ -60,7 +63,7 @@ from .verify.graph import GraphOptions
 
 KINDS = ("rendered", "phototourism", "strecha", "pseudo")
 MATCHINGS = ("ratio", "mnn")
-METHODS = ("colmap", "scnet", "scnet+graph", "colmap+graph")
+METHODS = ("colmap", "scnet", "scnet+graph", "colmap+graph", "oracle")
 _LANDMARK = re.compile(r"^(.+?)_\d+(?:_|$)")
 
 
@@ -417,7 +420,7 @@ def verify_method(method: str, database: Path, options: BenchOptions):
     run = VerifyRun(
         device=options.device, num_threads=options.num_threads, backup=False, progress=False
     )
-    if method in ("colmap", "colmap+graph"):
+    if method in ("colmap", "colmap+graph", "oracle"):
         baselines.colmap_verification(database, options.geometry, options.num_threads)
         if method == "colmap+graph":
             return verify_view_graph(database, options.graph, run)
@@ -464,6 +467,28 @@ def map_database(
     return MappingResult(mapper, images, registered, median, high, mapped.seconds)
 
 
+def keep_true_pairs(database: Path, raw: Path, scene: BenchScene, gt: ev.GroundTruth | None) -> int:
+    """Reject, in place, every verified pair that the benchmark does not count as a true pair
+    kept (:func:`count_predictions` with ground truth, else :func:`count_labelled`): the
+    oracle database. Returns how many pairs lost their geometry."""
+    if gt is None:
+        names = verified_pair_names(database)
+        wrong = [(a, b) for a, b in names if not scene.is_true_pair(a, b)]
+    else:
+        bad_precision = ev.EvaluateOptions().bad_precision
+        predictions = ev.evaluate_database(database, gt, raw_path=raw).predictions
+        wrong = [
+            (p.image1, p.image2)
+            for p in predictions
+            if p.verified
+            and (p.precision < bad_precision or not scene.is_true_pair(p.image1, p.image2))
+        ]
+    with colmap.ColmapDatabase(database) as db:
+        ids = {image.name: image_id for image_id, image in db.images().items()}
+        db.write_geometries([(*sorted((ids[a], ids[b])), None) for a, b in wrong])
+    return len(wrong)
+
+
 def centre_errors(reconstruction, gt: ev.GroundTruth) -> tuple[float, float]:
     """Median and max camera-centre error after a Sim(3) alignment
     (``evaluate_reconstruction``); inf with fewer than 3 aligned images."""
@@ -486,6 +511,8 @@ def run_method(
     start = time.perf_counter()
     report = verify_method(method, database, options)
     verify_seconds = time.perf_counter() - start
+    if method == "oracle":
+        keep_true_pairs(database, raw, scene, gt)
     auc5 = None
     if gt is None:
         counts = count_labelled(verified_pair_names(database), scene.is_true_pair)
@@ -694,6 +721,7 @@ __all__ = [
     "count_predictions",
     "failures",
     "graph_sources",
+    "keep_true_pairs",
     "landmark_of",
     "overlapping_pairs",
     "phototourism_scene",

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 from conftest import NUM_IMAGES, synthesize_image_set
 
+from scnet_sfm import colmap
 from scnet_sfm import evaluate as ev
 from scnet_sfm import graph_benchmark as gb
 from scnet_sfm.data.doppelganger import SceneOptions
@@ -252,11 +254,27 @@ def test_a_database_that_cannot_be_mapped_is_a_result(small_run) -> None:
     scene, options, _ = small_run
     raw = options.work / "raw" / "rendered-3" / "ratio.db"  # no verified pair at all
     copy = options.work / "unmappable.db"
-    from scnet_sfm import colmap
-
     colmap.fresh_copy(raw, copy)
     mapping = gb.map_database(copy, scene, "global", None, 2)
     assert mapping.registered == 0 and mapping.failure
+
+
+def test_the_oracle_keeps_exactly_the_true_pairs_colmap_verified(small_run) -> None:
+    scene, options, results = small_run
+    colmap_row = results[0]
+    assert colmap_row.counts.wrong > 0  # the doppelgangers COLMAP lets through
+    gt = ev.load_ground_truth(scene.gt_path)
+    raw = options.work / "raw" / "rendered-3" / "ratio.db"
+    oracle = gb.run_method(scene, "ratio", raw, "oracle", replace(options, mappers=()), gt)
+    true_kept = colmap_row.counts.true_kept
+    assert oracle.counts == gb.PairCounts(true_kept, 0, true_kept)
+    # Without ground truth the labels alone decide: every verified pair called false goes.
+    database = options.work / "labels-oracle.db"
+    colmap.fresh_copy(options.work / "runs" / "rendered-3" / "ratio" / "colmap.db", database)
+    names = gb.verified_pair_names(database)
+    removed = gb.keep_true_pairs(database, raw, scene, None)
+    assert removed > 0 and removed == sum(not scene.is_true_pair(a, b) for a, b in names)
+    assert all(scene.is_true_pair(a, b) for a, b in gb.verified_pair_names(database))
 
 
 def test_pseudo_ground_truth_pairs_are_those_sharing_enough_points() -> None:
