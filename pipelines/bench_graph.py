@@ -15,8 +15,9 @@ photo; ``--pseudo-one-camera NAME=FOLDER`` for the frames of one camera) labelle
 own model of them (``graph_benchmark.pseudo_scene``: pairs sharing 15 points are true, poses
 are the model's). The library (``scnet_sfm.graph_benchmark``) makes and caches the raw
 databases (ratio test and MNN), verifies a fresh copy of each with every method (``colmap``,
-``scnet``, ``scnet+graph``, ``colmap+graph``), counts wrong and true pairs, evaluates pose
-AUC@5 and maps each verified database with both pycolmap mappers. Each (scene, matching,
+``scnet``, ``scnet+graph``, ``colmap+graph``, and the ``oracle``: COLMAP's less the pairs the
+labels call wrong), counts wrong and true pairs, evaluates pose AUC@5 and maps each verified
+database with both pycolmap mappers, once per ``--mapping-seeds`` seed. Each (scene, matching,
 method) result is cached under ``<work>/results/``: a re-run after a kill only does what is
 missing (``--fresh`` recomputes). Outputs: the table on stdout and in ``--output``, the
 ``bench_graph`` section of ``--docs``, every figure in ``<work>/results.json``.
@@ -104,6 +105,12 @@ def parse_named_folder(value: str) -> tuple[str, Path]:
 @click.option("--method", "methods", multiple=True, type=click.Choice(gb.METHODS))
 @click.option("--mapper", "mappers", multiple=True, type=click.Choice(MAPPERS))
 @click.option(
+    "--mapping-seeds",
+    default="0,1,2",
+    show_default=True,
+    help="random seeds of the mappers, each run on the same database (both vary run to run)",
+)
+@click.option(
     "--weights",
     type=click.Path(dir_okay=False, exists=True, path_type=Path),
     help="SC-Net weights (default: the shipped ones)",
@@ -123,7 +130,8 @@ def parse_named_folder(value: str) -> tuple[str, Path]:
 )
 def main(
     work, seeds, phototourism, strecha, pseudo, pseudo_one_camera, max_image_size, matchings,
-    methods, mappers, weights, device, threads, seed, fresh, report_only, output, docs,
+    methods, mappers, mapping_seeds, weights, device, threads, seed, fresh, report_only, output,
+    docs,
 ) -> None:  # fmt: skip
     """Benchmark the view-graph stage on every scene given."""
     options = gb.BenchOptions(
@@ -135,6 +143,7 @@ def main(
         matchings=matchings or gb.MATCHINGS,
         methods=methods or gb.METHODS,
         mappers=mappers or MAPPERS,
+        mapping_seeds=tuple(parse_seeds((mapping_seeds,))),
     )
     if fresh:
         for path in (work / "results").glob("**/*.json"):
@@ -178,8 +187,11 @@ def main(
         "true pairs (renderer's pairs.json, every Strecha pair, same-landmark photos, pairs "
         "sharing 15 points in COLMAP's model of a pseudo scene) that are not wrong; both against "
         "COLMAP's on the same raw matches. graph cut = pairs the view-graph "
-        "stage rejected. reg = registered images of the largest model; err = camera-centre "
-        "error median / max after Sim(3) alignment, in ground-truth units."
+        "stage rejected. oracle = COLMAP's database less every pair the labels call wrong. "
+        f"Each database mapped once per mapping seed ({mapping_seeds}): "
+        "reg = registered images of the largest model (fewest-most over the seeds); err = "
+        "camera-centre error after Sim(3) alignment, in ground-truth units: the median over the "
+        "seeds of each model's median / the largest of any seed."
     )
     lines = gb.failures(results)
     text = f"{header}\n\n{gb.results_table(results)}"

@@ -27,13 +27,17 @@ Figures (:class:`MethodResult`), pair labels by scene kind:
   model, :func:`pseudo_scene`) and not wrong;
 - both are shown against COLMAP's on the same raw database (:func:`results_table`);
 - pose AUC@5 where there is ground truth, the graph stage's seconds, and per mapper
-  (incremental and global) the registered images of the largest model and, with ground truth,
-  its median / max camera-centre error after a Sim(3) alignment. A database that cannot be
-  mapped gets its reason in place of a model.
+  (incremental and global) and mapping seed (``BenchOptions.mapping_seeds``: both mappers vary
+  from run to run, the global one by whole models on ten photos) the registered images of the
+  largest model and, with ground truth, its median / max camera-centre error after a Sim(3)
+  alignment. A database that cannot be mapped gets its reason in place of a model. The table
+  shows, per mapper, the fewest images registered and the median over seeds of the median
+  error / the largest error of any seed.
 
 Every (scene, matching, method) result is cached as JSON under ``<work>/results/`` (written
 whole, so a kill leaves none half-written) and reused while its :func:`cache_key` matches:
-a re-run after a kill only does what is missing.
+a re-run after a kill only does what is missing, and more mapping seeds only map the verified
+database again.
 """
 
 from __future__ import annotations
@@ -48,6 +52,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from itertools import combinations
 from pathlib import Path
+
+import numpy as np
 
 from . import baselines, colmap
 from . import evaluate as ev
@@ -264,6 +270,7 @@ class MappingResult:
     Attributes:
         mapper: incremental or global.
         images: images in the database.
+        seed: the mapper's random seed.
         registered: registered images of the largest model (0: no model).
         centre_error_median, centre_error_max: ground-truth units after Sim(3) alignment;
             None without ground truth or a model.
@@ -278,6 +285,7 @@ class MappingResult:
     centre_error_max: float | None = None
     seconds: float = 0.0
     failure: str = ""
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -318,8 +326,12 @@ class MethodResult:
         mappings = tuple(MappingResult(**m) for m in data["mappings"])
         return cls(**{**data, "counts": PairCounts(**data["counts"]), "mappings": mappings})
 
-    def mapping(self, mapper: str) -> MappingResult | None:
-        return next((m for m in self.mappings if m.mapper == mapper), None)
+    def mappings_of(self, mapper: str) -> list[MappingResult]:
+        """Every seed's mapping of ``mapper``."""
+        return [m for m in self.mappings if m.mapper == mapper]
+
+    def mapping(self, mapper: str, seed: int) -> MappingResult | None:
+        return next((m for m in self.mappings if (m.mapper, m.seed) == (mapper, seed)), None)
 
 
 # --------------------------------------------------------------------------- the run
@@ -339,6 +351,7 @@ class BenchOptions:
         matchings: raw-match variants, of :data:`MATCHINGS`.
         methods: methods, of :data:`METHODS`.
         mappers: mappers, of ``reconstruct.MAPPERS``.
+        mapping_seeds: random seeds each mapper runs with, each on the same database.
     """
 
     work: Path
@@ -350,8 +363,13 @@ class BenchOptions:
     matchings: tuple[str, ...] = MATCHINGS
     methods: tuple[str, ...] = METHODS
     mappers: tuple[str, ...] = MAPPERS
+    mapping_seeds: tuple[int, ...] = (0, 1, 2)
 
     def __post_init__(self) -> None:
+        if not self.mapping_seeds or len(set(self.mapping_seeds)) != len(self.mapping_seeds):
+            raise ConfigError(
+                f"mapping seeds must be distinct and at least one: {self.mapping_seeds}"
+            )
         for name, chosen, known in (
             ("matching", self.matchings, MATCHINGS),
             ("method", self.methods, METHODS),
@@ -436,35 +454,58 @@ def verify_method(method: str, database: Path, options: BenchOptions):
 
 
 def map_database(
-    database: Path, scene: BenchScene, mapper: str, gt: ev.GroundTruth | None, threads: int
+    database: Path,
+    scene: BenchScene,
+    mapper: str,
+    gt: ev.GroundTruth | None,
+    threads: int,
+    seed: int = 0,
 ) -> MappingResult:
-    """The largest model of one mapper, scored against ``gt`` where there is one; a database
-    that cannot be mapped gets the reason instead (the benchmark goes on)."""
+    """The largest model of one mapper with one random seed, scored against ``gt`` where there
+    is one; a database that cannot be mapped gets the reason instead (the benchmark goes on)."""
     with colmap.open_read_only(database) as reader:
         images = len(reader.images())
-    output = database.with_name(f"{database.stem}-{mapper}")
+    output = database.with_name(f"{database.stem}-{mapper}-{seed}")
     start = time.perf_counter()
+    options = ReconstructOptions(mapper=mapper, num_threads=threads, random_seed=seed)
     try:
-        mapped = baselines.map_largest(
-            database,
-            scene.image_dir,
-            output,
-            ReconstructOptions(mapper=mapper, num_threads=threads),
-        )
+        mapped = baselines.map_largest(database, scene.image_dir, output, options)
     except (ScnetError, RuntimeError, ValueError) as error:  # pycolmap raises RuntimeError
         return MappingResult(
             mapper,
             images,
             seconds=time.perf_counter() - start,
             failure=f"{type(error).__name__}: {error}",
+            seed=seed,
         )
     if mapped.reconstruction is None:
-        return MappingResult(mapper, images, seconds=mapped.seconds, failure=mapped.reason)
+        return MappingResult(
+            mapper, images, seconds=mapped.seconds, failure=mapped.reason, seed=seed
+        )
     registered = mapped.reconstruction.num_reg_images()
     if gt is None:
-        return MappingResult(mapper, images, registered, seconds=mapped.seconds)
+        return MappingResult(mapper, images, registered, seconds=mapped.seconds, seed=seed)
     median, high = centre_errors(mapped.reconstruction, gt)
-    return MappingResult(mapper, images, registered, median, high, mapped.seconds)
+    return MappingResult(mapper, images, registered, median, high, mapped.seconds, seed=seed)
+
+
+def map_missing(
+    result: MethodResult, scene: BenchScene, options: BenchOptions, gt: ev.GroundTruth | None
+) -> MethodResult:
+    """``result`` with a mapping for every mapper and seed of ``options``: those it lacks are
+    mapped from its verified database."""
+    database = run_database(options.work, result.scene, result.matching, result.method)
+    missing = [
+        (mapper, seed)
+        for mapper in options.mappers
+        for seed in options.mapping_seeds
+        if result.mapping(mapper, seed) is None
+    ]
+    mapped = tuple(
+        map_database(database, scene, mapper, gt, options.num_threads, seed)
+        for mapper, seed in missing
+    )
+    return replace(result, mappings=result.mappings + mapped) if mapped else result
 
 
 def keep_true_pairs(database: Path, raw: Path, scene: BenchScene, gt: ev.GroundTruth | None) -> int:
@@ -504,8 +545,9 @@ def run_method(
     options: BenchOptions,
     gt: ev.GroundTruth | None,
 ) -> MethodResult:
-    """One method on a fresh copy of one raw database: verify, count, evaluate, map."""
-    database = options.work / "runs" / scene.name / matching / f"{method}.db"
+    """One method on a fresh copy of one raw database: verify, count, evaluate; the mappings
+    are :func:`map_missing`'s."""
+    database = run_database(options.work, scene.name, matching, method)
     database.parent.mkdir(parents=True, exist_ok=True)
     colmap.fresh_copy(raw, database)
     start = time.perf_counter()
@@ -520,9 +562,6 @@ def run_method(
         evaluation = ev.evaluate_database(database, gt, raw_path=raw)
         counts = count_predictions(evaluation.predictions, scene.is_true_pair)
         auc5 = evaluation.pairs.auc[5.0]
-    mappings = tuple(
-        map_database(database, scene, mapper, gt, options.num_threads) for mapper in options.mappers
-    )
     return MethodResult(
         scene.name,
         scene.kind,
@@ -533,10 +572,15 @@ def run_method(
         verify_seconds,
         None if report is None else report.graph_seconds,
         None if report is None else report.graph_rejected,
-        mappings,
+        (),
         cache_key(options, method),
         None if report is None else getattr(report, "graph_reverified", 0),
     )
+
+
+def run_database(work: Path, scene: str, matching: str, method: str) -> Path:
+    """Where a method's verified copy of a raw database lives."""
+    return work / "runs" / scene / matching / f"{method}.db"
 
 
 def result_path(work: Path, scene: str, matching: str, method: str) -> Path:
@@ -586,15 +630,35 @@ def run_scene(
             if result is None and not compute:
                 log(f"{scene.name} {matching} {method}: not run yet")
                 continue
+            if compute and result is not None and not _mappable(result, options):
+                result = None  # its verified database is gone: verify again
             if result is None:
                 databases = databases or raw_databases(scene, options)
                 result = run(scene, matching, databases[matching], method, options, gt)
-                write_cached(path, result)
-                log(f"{scene.name} {matching} {method}: {short(result)}")
-            else:
-                log(f"{scene.name} {matching} {method}: cached")
+                write_cached(path, result)  # a kill while mapping keeps the verification
+            if compute:
+                mapped = map_missing(result, scene, options, gt)
+                if mapped is not result:
+                    result = mapped
+                    write_cached(path, result)
+                    log(f"{scene.name} {matching} {method}: {short(result)}")
+                    results.append(result)
+                    continue
+            log(f"{scene.name} {matching} {method}: cached")
             results.append(result)
     return results
+
+
+def _mappable(result: MethodResult, options: BenchOptions) -> bool:
+    """Whether every mapping ``options`` asks for is in ``result`` or can be made from its
+    verified database."""
+    complete = all(
+        result.mapping(mapper, seed) is not None
+        for mapper in options.mappers
+        for seed in options.mapping_seeds
+    )
+    database = run_database(options.work, result.scene, result.matching, result.method)
+    return complete or database.is_file()
 
 
 def run_benchmark(
@@ -624,7 +688,8 @@ def write_results(path: Path, results: Sequence[MethodResult]) -> None:
 
 def short(result: MethodResult) -> str:
     c = result.counts
-    maps = ", ".join(f"{m.mapper} {_registered(m)}" for m in result.mappings)
+    mappers = dict.fromkeys(m.mapper for m in result.mappings)
+    maps = ", ".join(f"{m} {_registered(result.mappings_of(m))}" for m in mappers)
     return f"{c.verified} verified, {c.wrong} wrong, {c.true_kept} true; {maps}"
 
 
@@ -635,19 +700,26 @@ def _share(value: int, reference: int | None) -> str:
     return f"{value} / {reference}{percent}"
 
 
-def _registered(mapping: MappingResult | None) -> str:
-    if mapping is None:
+def _registered(mappings: Sequence[MappingResult]) -> str:
+    """Registered images over the seeds: "10/10", or the range "8-10/10" (a failure is 0)."""
+    if not mappings:
         return "-"
-    if mapping.failure:
+    if all(m.failure for m in mappings):
         return "failed"
-    return f"{mapping.registered}/{mapping.images}"
+    counts = [0 if m.failure else m.registered for m in mappings]
+    low, high = min(counts), max(counts)
+    return f"{low}/{mappings[0].images}" if low == high else f"{low}-{high}/{mappings[0].images}"
 
 
-def _errors(mapping: MappingResult | None) -> str:
-    if mapping is None or mapping.failure or mapping.centre_error_median is None:
+def _errors(mappings: Sequence[MappingResult]) -> str:
+    """Median over the seeds of each model's median centre error / the largest error of any."""
+    scored = [m for m in mappings if not m.failure and m.centre_error_median is not None]
+    if not scored:
         return "-"
-    high = mapping.centre_error_max
-    return f"{mapping.centre_error_median:.3g} / {'inf' if high is None else f'{high:.3g}'}"
+    median = float(np.median([m.centre_error_median for m in scored]))
+    highs = [m.centre_error_max for m in scored]
+    high = "inf" if None in highs else f"{max(highs):.3g}"
+    return f"{median:.3g} / {high}"
 
 
 TABLE_COLUMNS = (
@@ -674,7 +746,7 @@ def results_table(results: Sequence[MethodResult]) -> str:
     lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
     for r in results:
         reference = colmap_counts.get((r.scene, r.matching))
-        incremental, global_ = r.mapping("incremental"), r.mapping("global")
+        incremental, global_ = r.mappings_of("incremental"), r.mappings_of("global")
         cells = [
             r.scene,
             r.matching,
@@ -723,6 +795,7 @@ __all__ = [
     "graph_sources",
     "keep_true_pairs",
     "landmark_of",
+    "map_missing",
     "overlapping_pairs",
     "phototourism_scene",
     "pseudo_scene",
@@ -731,6 +804,7 @@ __all__ = [
     "rendered_scene",
     "results_table",
     "run_benchmark",
+    "run_database",
     "run_method",
     "run_scene",
     "strecha_scenes",

@@ -133,6 +133,26 @@ def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
         ("ratio", "colmap"), ("ratio", "scnet+graph"), ("mnn", "colmap")]]  # fmt: skip
 
 
+def test_table_sums_up_the_mapping_seeds() -> None:
+    runs = (
+        gb.MappingResult("incremental", 8, 8, 0.01, 0.05, 1.0, seed=0),
+        gb.MappingResult("incremental", 8, 6, 0.5, 2.0, 1.0, seed=1),
+        gb.MappingResult("incremental", 8, 8, 0.02, 0.04, 1.0, seed=2),
+        gb.MappingResult("global", 8, 8, 0.01, 0.02, 1.0, seed=0),
+        gb.MappingResult("global", 8, 0, seconds=1.0, failure="no model", seed=1),
+    )
+    row = result("colmap", gb.PairCounts(3, 1, 2), mappings=runs)
+    cells = gb.results_table([row]).splitlines()[2].strip("|").split("|")
+    columns = {k: v.strip() for k, v in zip(gb.TABLE_COLUMNS, cells, strict=True)}
+    # The fewest and most images registered; the median of the medians, the worst maximum.
+    assert columns["incr. reg"] == "6-8/8"
+    assert columns["incr. err med / max"] == "0.02 / 2"
+    assert columns["global reg"] == "0-8/8"  # a seed without a model counts as none
+    assert columns["global err med / max"] == "0.01 / 0.02"
+    assert row.mapping("incremental", 1).registered == 6 and row.mapping("global", 2) is None
+    assert gb.short(row).endswith("incremental 6-8/8, global 0-8/8")
+
+
 def test_results_survive_json_with_infinite_errors(tmp_path: Path) -> None:
     row = result(
         "colmap",
@@ -144,7 +164,7 @@ def test_results_survive_json_with_infinite_errors(tmp_path: Path) -> None:
     gb.write_cached(path, row)
     back = gb.read_cached(path, "k")
     assert back is not None and back.counts == row.counts
-    assert back.mapping("incremental").centre_error_median is None
+    assert back.mapping("incremental", 0).centre_error_median is None
     assert gb.read_cached(path, "other settings") is None
     assert gb.read_cached(path, None) == back  # a report takes any settings
     path.write_text('{"scene": ')  # a half-written file (not by write_cached) is no result
@@ -156,6 +176,9 @@ def test_options_reject_unknown_names(tmp_path: Path) -> None:
         gb.BenchOptions(tmp_path, methods=("colmap", "magic"))
     with pytest.raises(ConfigError, match="mapper"):
         gb.BenchOptions(tmp_path, mappers=("sequential",))
+    for seeds in ((), (1, 1)):
+        with pytest.raises(ConfigError, match="mapping seeds"):
+            gb.BenchOptions(tmp_path, mapping_seeds=seeds)
 
 
 # --------------------------------------------------------------------------- end to end
@@ -178,6 +201,7 @@ def small_run(tmp_path_factory: pytest.TempPathFactory, tiny_weights: Path):
         matchings=("ratio",),
         methods=("colmap", "scnet+graph"),
         mappers=("incremental",),
+        mapping_seeds=(0,),
     )
     results = gb.run_benchmark([scene], options)
     return scene, options, results
@@ -234,6 +258,16 @@ def test_a_rerun_only_does_what_is_missing(small_run) -> None:
     again = gb.run_scene(scene, options, run=counting_run)
     assert calls == ["scnet+graph"]
     assert again[1].counts == results[1].counts  # same seeds, same decisions
+    # Another mapping seed maps the verified databases again and verifies nothing.
+    more = replace(options, mapping_seeds=(0, 1))
+    calls.clear()
+    mapped = gb.run_scene(scene, more, run=counting_run)
+    assert calls == []
+    assert [[(m.mapper, m.seed) for m in r.mappings] for r in mapped] == [
+        [("incremental", 0), ("incremental", 1)]
+    ] * 2
+    assert [r.counts for r in mapped] == [r.counts for r in again]
+    assert gb.run_scene(scene, more, compute=False) == mapped  # written back to the cache
     # Other settings (a RANSAC seed) make every cached result stale.
     reseeded = gb.BenchOptions(
         options.work,
