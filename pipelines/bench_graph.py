@@ -134,22 +134,22 @@ def main(
     docs,
 ) -> None:  # fmt: skip
     """Benchmark the view-graph stage on every scene given."""
-    options = gb.BenchOptions(
-        work,
-        weights or default_weights_path(),
-        device,
-        threads,
-        GeometryOptions(random_seed=seed),
-        matchings=matchings or gb.MATCHINGS,
-        methods=methods or gb.METHODS,
-        mappers=mappers or MAPPERS,
-        mapping_seeds=tuple(parse_seeds((mapping_seeds,))),
-    )
-    if fresh:
-        for path in (work / "results").glob("**/*.json"):
-            path.unlink()
     start = time.perf_counter()
     try:
+        options = gb.BenchOptions(
+            work,
+            weights or default_weights_path(),
+            device,
+            threads,
+            GeometryOptions(random_seed=seed),
+            matchings=matchings or gb.MATCHINGS,
+            methods=methods or gb.METHODS,
+            mappers=mappers or MAPPERS,
+            mapping_seeds=tuple(parse_seeds((mapping_seeds,))),
+        )
+        if fresh:
+            for path in (work / "results").glob("**/*.json"):
+                path.unlink()
         scenes = [gb.rendered_scene(work, s, threads) for s in parse_seeds(seeds)]
         if phototourism is not None:
             scenes.append(gb.phototourism_scene(phototourism, max_image_size, threads))

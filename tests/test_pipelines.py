@@ -71,6 +71,11 @@ def test_a_user_error_is_one_line_without_a_traceback(tmp_path):
     missing = run_pipeline("train_small.py", str(tmp_path / "out"), str(tmp_path / "none.yaml"))
     assert missing.returncode == 1 and "Traceback" not in missing.stderr
     assert "none.yaml" in missing.stderr
+    twice = run_pipeline(
+        "bench_graph.py", "--work", str(tmp_path / "bench"), "--mapping-seeds", "1,1"
+    )
+    assert twice.returncode == 1 and "Traceback" not in twice.stderr
+    assert twice.stderr.startswith("Error: mapping seeds must be distinct")
 
 
 def test_logit_sweep_prints_the_model_cards_measures(synthetic_scene, tiny_weights, tmp_path):
