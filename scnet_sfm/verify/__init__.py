@@ -54,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+from threadpoolctl import threadpool_limits
 
 from .. import colmap
 from ..colmap import ColmapDatabase
@@ -548,7 +549,10 @@ def check_view_graph(
     whose own inliers fit the graph keeps its geometry
     (:func:`scnet_sfm.verify.graph.keep_agreeing_pairs`)."""
     start = time.perf_counter()
-    with quiet_colmap():
+    # One thread for NumPy's BLAS and OpenMP here: the stage's products are small, and on a
+    # busy machine idle pool threads spinning for work made them several times slower
+    # (docs/performance.md).
+    with quiet_colmap(), threadpool_limits(1):
         graph = read_view_graph(db, db.verified_pair_ids(), options.graph)
         decision = reject_inconsistent_pairs(graph.pairs, options.graph)
         recovered = reverify_rejected(

@@ -355,18 +355,12 @@ def reject_inconsistent_pairs(
     graph = _Graph.from_pairs(pairs)
     triangles = _triangles(graph, options.max_triangles_per_pair)
     belief = _beliefs(graph, triangles, _cycle_errors(graph.rotations, triangles), options)
-    doubted = belief < 0.5
-    result = _filter_by_averaging(graph, ~doubted, belief, options)
-    if doubted.any():
-        # Averaging also starts from all pairs, under the same threshold (a mostly wrong
-        # start would measure a loose one), and the outcome that keeps more pair weight
-        # wins: averaging all pairs is robust to many wrong pairs on its own, and noisy true
-        # triangles can doubt enough true pairs around a doppelganger block for the block to
-        # win an averaging that starts without them.
-        everything = _filter_by_averaging(
-            graph, np.ones_like(doubted), belief, options, result.threshold
-        )
-        result = max((result, everything), key=lambda r: graph.weights[r.kept].sum())
+    # pycolmap's rotation averaging parallelizes with OpenMP, whose threads spin while they
+    # wait for work: on a busy 2-core machine that made averaging 1,000 images 20x slower
+    # (65 s against 3.6 s), and one thread is fast enough at this size. Limited once here:
+    # each limit scans the loaded libraries (5 ms), and averaging runs once per component.
+    with threadpool_limits(1, user_api="openmp"):
+        result = _decide(graph, belief, options)
     reasons = _reasons(graph, result)
     num_triangles = np.bincount(triangles.ravel(), minlength=graph.num_edges)
     verdicts = tuple(
@@ -382,6 +376,24 @@ def reject_inconsistent_pairs(
         for e, pair in enumerate(pairs)
     )
     return GraphDecision(verdicts, result.threshold)
+
+
+def _decide(graph: _Graph, belief: np.ndarray, options: GraphOptions) -> _Filtered:
+    """Averaging and filtering from the believed pairs, and from all pairs where some are
+    doubted: the outcome that keeps more pair weight."""
+    doubted = belief < 0.5
+    result = _filter_by_averaging(graph, ~doubted, belief, options)
+    if doubted.any():
+        # Averaging also starts from all pairs, under the same threshold (a mostly wrong
+        # start would measure a loose one), and the outcome that keeps more pair weight
+        # wins: averaging all pairs is robust to many wrong pairs on its own, and noisy true
+        # triangles can doubt enough true pairs around a doppelganger block for the block to
+        # win an averaging that starts without them.
+        everything = _filter_by_averaging(
+            graph, np.ones_like(doubted), belief, options, result.threshold
+        )
+        result = max((result, everything), key=lambda r: graph.weights[r.kept].sum())
+    return result
 
 
 @dataclass(frozen=True)
@@ -680,7 +692,8 @@ def _average_rotations(
     options: GraphOptions,
 ) -> np.ndarray | None:
     """(len(nodes), 3, 3) cam_from_world rotations of one connected component from pycolmap's
-    rotation averaging over ``edges``, or None when it fails."""
+    rotation averaging over ``edges``, or None when it fails (its caller limits OpenMP to one
+    thread: :func:`reject_inconsistent_pairs`)."""
     reconstruction = pycolmap.Reconstruction()
     # Rotation averaging needs cameras, rigs and frames; their intrinsics play no part.
     camera = pycolmap.Camera(
@@ -706,11 +719,7 @@ def _average_rotations(
     # 0 turns pycolmap's own filter off: it would also drop every image outside the largest
     # component that remains, and the decision here needs the errors of all pairs.
     estimator.max_rotation_error_deg = 0.0
-    # pycolmap's solver parallelizes with OpenMP, whose threads spin while they wait for work:
-    # on a busy 2-core machine that made averaging 1,000 images 20x slower (65 s against
-    # 3.6 s), and one thread is fast enough at this size.
-    with threadpool_limits(1, user_api="openmp"):
-        averaged = pycolmap.run_rotation_averaging(estimator, pose_graph, reconstruction, [])
+    averaged = pycolmap.run_rotation_averaging(estimator, pose_graph, reconstruction, [])
     if not averaged:
         return None
     images = [reconstruction.image(node + 1) for node in nodes.tolist()]
