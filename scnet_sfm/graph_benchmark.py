@@ -768,13 +768,18 @@ def results_table(results: Sequence[MethodResult]) -> str:
 
 
 def failures(results: Sequence[MethodResult]) -> list[str]:
-    """One line per mapping that made no model, with its reason."""
-    return [
-        f"{r.scene} {r.matching} {r.method} {m.mapper}: {m.failure}"
-        for r in results
-        for m in r.mappings
-        if m.failure
-    ]
+    """One line per mapper and reason of a method that made no model, with the seeds it
+    happened with."""
+    lines = []
+    for r in results:
+        seeds: dict[tuple[str, str], list[int]] = {}
+        for m in r.mappings:
+            if m.failure:
+                seeds.setdefault((m.mapper, m.failure), []).append(m.seed)
+        for (mapper, failure), failed in seeds.items():
+            listed = ", ".join(map(str, failed))
+            lines.append(f"{r.scene} {r.matching} {r.method} {mapper} (seed {listed}): {failure}")
+    return lines
 
 
 __all__ = [

@@ -129,7 +129,7 @@ def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
     assert columns["global reg"] == "failed"
     mnn = dict(zip(gb.TABLE_COLUMNS, lines[4].strip("|").split("|"), strict=True))
     assert mnn["wrong / COLMAP's"].strip() == "0 / 0"  # no share of nothing
-    assert gb.failures(rows) == [f"s {m} {r} global: no model" for m, r in [
+    assert gb.failures(rows) == [f"s {m} {r} global (seed 0): no model" for m, r in [
         ("ratio", "colmap"), ("ratio", "scnet+graph"), ("mnn", "colmap")]]  # fmt: skip
 
 
@@ -151,6 +151,9 @@ def test_table_sums_up_the_mapping_seeds() -> None:
     assert columns["global err med / max"] == "0.01 / 0.02"
     assert row.mapping("incremental", 1).registered == 6 and row.mapping("global", 2) is None
     assert gb.short(row).endswith("incremental 6-8/8, global 0-8/8")
+    failed = replace(runs[4], seed=3)
+    twice = result("colmap", gb.PairCounts(3, 1, 2), mappings=(*runs, failed))
+    assert gb.failures([twice]) == ["s ratio colmap global (seed 1, 3): no model"]
 
 
 def test_results_survive_json_with_infinite_errors(tmp_path: Path) -> None:
