@@ -156,10 +156,7 @@ def reconstruct(
         output_dir.mkdir(parents=True, exist_ok=True)
         reconstructions = _map(database, image_dir, output_dir, options, num_images, progress)
     if not reconstructions:
-        raise MappingError(
-            f"no model could be built from {database}: too few verified pairs connect the "
-            "images (try mutual_nn matching, a lower --min-inliers, or more overlapping images)"
-        )
+        raise MappingError(f"no model could be built from {database}: {_no_model_hint(options)}")
     seconds = time.perf_counter() - start
     if recording is not None:
         from . import viz
@@ -192,6 +189,21 @@ def _is_model(path: Path) -> bool:
     return all(
         (path / f"{name}.bin").is_file() or (path / f"{name}.txt").is_file()
         for name in _MODEL_FILES
+    )
+
+
+def _no_model_hint(options: ReconstructOptions) -> str:
+    """What a user can try when a mapper made no model."""
+    if options.mapper == "global":
+        # Its rotation and translation averaging can fail on a graph the incremental mapper
+        # maps, and its outcome changes with the seed (docs/benchmarks.md, Sacre Coeur).
+        return (
+            "the global mapper failed on its view graph (try another --seed, the incremental "
+            "mapper, mutual_nn matching or more overlapping images)"
+        )
+    return (
+        "too few verified pairs connect the images (try mutual_nn matching, a lower "
+        "--min-inliers, or more overlapping images)"
     )
 
 

@@ -288,6 +288,20 @@ def test_reconstruct_cli_global_mapper(finished_run, image_dir, tmp_path):
     assert pycolmap.Reconstruction(tmp_path / "global" / "0").num_reg_images() >= 3
 
 
+@pytest.mark.parametrize(
+    ("mapper", "hint"),
+    [("incremental", "too few verified pairs"), ("global", "try another --seed")],
+)
+def test_a_mapper_without_a_model_says_what_to_try(
+    finished_run, image_dir, tmp_path, monkeypatch, mapper, hint
+):
+    workspace, _, _ = finished_run
+    monkeypatch.setattr(reconstruct_stage, "_map", lambda *args: {})  # the mapper made none
+    options = ReconstructOptions(mapper=mapper, num_threads=2)
+    with pytest.raises(MappingError, match=f"no model could be built from .*{hint}"):
+        reconstruct(workspace / pipeline.DATABASE_NAME, image_dir, tmp_path / "m", options)
+
+
 def test_reconstruct_keeps_existing_models_unless_overwrite(finished_run, image_dir, tmp_path):
     workspace, _, _ = finished_run
     output = tmp_path / "sparse"
