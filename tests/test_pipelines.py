@@ -95,3 +95,31 @@ def test_logit_sweep_prints_the_model_cards_measures(synthetic_scene, tiny_weigh
     assert 60 <= float(true.rstrip(" %")) <= 80  # the scene's matches are 70 % inliers
     bad = run_pipeline("logit_sweep.py", "--scene", "no-colon", "--weights", str(tiny_weights))
     assert bad.returncode == 2 and "NAME=RAW.db:GT" in bad.stderr
+
+
+def test_device_train_brings_back_weights_or_the_latest_checkpoint(tmp_path):
+    tiny = ["device=cpu", "num_threads=1", "batch_size=2", "val_batch_size=2", "val_interval=1"]
+    tiny += ["data.synthetic.train_pairs=4", "data.synthetic.val_pairs=2"]
+    tiny += ["data.max_correspondences=200", "data.synthetic.pairs.num_correspondences=[100,200]"]
+    args = [arg for key in tiny for arg in ("--set", key)]
+
+    def device_train(name: str, seconds: int, steps: int) -> subprocess.CompletedProcess:
+        env = {
+            **os.environ,
+            "OUT": str(tmp_path / name),
+            "TRAIN_RUN": str(tmp_path / f"{name}-run"),
+            "TRAIN_SECONDS": str(seconds),
+        }
+        command = ["bash", "pipelines/device_train.sh", *args, "--set", f"steps={steps}"]
+        return subprocess.run(command, capture_output=True, text=True, env=env, cwd=ROOT)
+
+    finished = device_train("finished", 300, 1)
+    assert finished.returncode == 0, finished.stderr
+    assert (tmp_path / "finished" / "weights.safetensors").is_file()
+    assert (tmp_path / "finished" / "metrics.jsonl").is_file()
+    # Stopped by its time budget: the latest checkpoint comes back instead.
+    stopped = device_train("stopped", 20, 100_000)
+    assert stopped.returncode == 0, stopped.stderr
+    assert "training exit 124" in stopped.stdout
+    kept = sorted(path.name for path in (tmp_path / "stopped").glob("step_*.safetensors"))
+    assert len(kept) == 1 and not (tmp_path / "stopped" / "weights.safetensors").exists()
