@@ -3,7 +3,7 @@
 # one command of at most 10 minutes): train a config for at most TRAIN_SECONDS, then bring back
 # the final weights, or the latest checkpoint's where time ran out, with the training log and
 # metrics; compare them here with pipelines/compare_weights.py and the Strecha benchmark
-# (docs/training.md, "How weights are chosen").
+# (docs/experiments.md, "How weights are chosen").
 #
 # Set up pycolmap for the device as pipelines/device_session.sh says, then, with the device
 # tool: command "bash pipelines/device_train.sh", carry [".device"], timeout_s 580.
