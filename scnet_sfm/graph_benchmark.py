@@ -28,11 +28,11 @@ Figures (:class:`MethodResult`), pair labels by scene kind:
 - both are shown against COLMAP's on the same raw database (:func:`results_table`);
 - pose AUC@5 where there is ground truth, the graph stage's seconds, and per mapper
   (incremental and global) and mapping seed (``BenchOptions.mapping_seeds``: both mappers vary
-  from run to run, the global one by whole models on ten photos) the registered images of the
-  largest model and, with ground truth, its median / max camera-centre error after a Sim(3)
-  alignment. A database that cannot be mapped gets its reason in place of a model. The table
-  shows, per mapper, the fewest images registered and the median over seeds of the median
-  error / the largest error of any seed.
+  from run to run, docs/benchmarks.md) the registered images of the largest model and, with
+  ground truth, its median / max camera-centre error after a Sim(3) alignment. A database
+  that cannot be mapped gets its reason in place of a model. The table shows, per mapper, the
+  fewest images registered and the median over seeds of the median error / the largest error
+  of any seed.
 
 Every (scene, matching, method) result is cached as JSON under ``<work>/results/`` (written
 whole, so a kill leaves none half-written) and reused while its :func:`cache_key` matches:
@@ -270,12 +270,12 @@ class MappingResult:
     Attributes:
         mapper: incremental or global.
         images: images in the database.
-        seed: the mapper's random seed.
         registered: registered images of the largest model (0: no model).
         centre_error_median, centre_error_max: ground-truth units after Sim(3) alignment;
             None without ground truth or a model.
         seconds: mapping wall time.
         failure: why there is no model ("" when there is one).
+        seed: the mapper's random seed.
     """
 
     mapper: str
