@@ -193,3 +193,21 @@ def test_view_graph_recording(verified, tmp_path):
     assert "LineStrips2D:strips" in found["/verify/graph/kept"]
     assert len(rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:strips")[0]) == 1
     assert rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:labels")[0] == ["rotation"]
+
+
+def test_the_stage_judges_colmaps_own_verification_which_stores_no_poses(make_scene):
+    # COLMAP's verification with its defaults stores no relative pose for uncalibrated pairs.
+    scene = make_scene(num_cameras=3, images_per_camera=3, prior_focal_length=False)
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = 2
+    pycolmap.geometric_verification(scene.database_path, verifier_options=verifier)
+    with ColmapDatabase(scene.database_path) as db:
+        verified = db.verified_pair_ids()
+        poses = [db.geometry(*pycolmap.pair_id_to_image_pair(p)).cam2_from_cam1 for p in verified]
+    assert verified and all(pose is None for pose in poses)
+    report = verify_view_graph(scene.database_path, NO_CALIBRATION, QUIET)
+    assert report.graph_pairs == len(verified)
+    # Posed for the graph, not written back: only re-verified pairs hold a new geometry.
+    with ColmapDatabase(scene.database_path) as db:
+        after = [db.geometry(*pycolmap.pair_id_to_image_pair(p)) for p in db.verified_pair_ids()]
+    assert sum(g.cam2_from_cam1 is not None for g in after) == report.graph_reverified

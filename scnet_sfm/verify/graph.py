@@ -765,8 +765,8 @@ def read_view_graph(
 
     Args:
         database: the open database (read only).
-        pair_ids: pairs to read; those without a stored geometry with a relative pose and
-            inliers are left out (the graph cannot judge them).
+        pair_ids: pairs to read; those without a stored geometry with inliers, or that cannot
+            be posed, are left out (the graph cannot judge them).
         options: the stage's options (defaults: GraphOptions()).
         confidences: optional ``GraphPair.confidence`` by pair id (default 1).
 
@@ -835,13 +835,25 @@ def _closure_error(pairs: Sequence[GraphPair], triangles: np.ndarray) -> float:
 def _stored_geometries(
     database: ColmapDatabase, pair_ids: Iterable[int]
 ) -> dict[int, pycolmap.TwoViewGeometry]:
-    """Stored geometries with a relative pose and inliers, by pair id."""
+    """Stored geometries with inliers, by pair id, each with a relative pose: COLMAP's own
+    verification stores none for uncalibrated pairs, so those are posed here with the
+    database's cameras; a pair that cannot be posed is left out (the graph cannot judge it)."""
     stored = {}
+    cameras, images = database.cameras(), database.images()
     for pair_id in set(pair_ids):
-        geometry = database.geometry(*pycolmap.pair_id_to_image_pair(pair_id))
-        usable = geometry is not None and geometry.cam2_from_cam1 is not None
-        if usable and len(geometry.inlier_matches) > 0:
-            stored[pair_id] = geometry
+        image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+        geometry = database.geometry(image_id1, image_id2)
+        if geometry is None or len(geometry.inlier_matches) == 0:
+            continue
+        if geometry.cam2_from_cam1 is None and not pycolmap.estimate_two_view_geometry_pose(
+            cameras[images[image_id1].camera_id],
+            database.keypoints(image_id1),
+            cameras[images[image_id2].camera_id],
+            database.keypoints(image_id2),
+            geometry,  # a copy read from the database: posing it writes nothing back
+        ):
+            continue
+        stored[pair_id] = geometry
     return stored
 
 
