@@ -242,11 +242,17 @@ def count_predictions(
     below ``bad_precision`` (evaluate's bad pairs); a true pair is kept when verified, not
     wrong and ``is_true``."""
     verified = [p for p in predictions if p.verified]
-    wrong = [p.precision < bad_precision for p in verified]
-    kept = sum(
-        not bad and is_true(p.image1, p.image2) for p, bad in zip(verified, wrong, strict=True)
-    )
-    return PairCounts(len(verified), sum(wrong), kept)
+    wrong = sum(p.precision < bad_precision for p in verified)
+    kept = sum(is_true_kept(p, is_true, bad_precision) for p in verified)
+    return PairCounts(len(verified), wrong, kept)
+
+
+def is_true_kept(
+    prediction: ev.PairPrediction, is_true: Callable[[str, str], bool], bad_precision: float
+) -> bool:
+    """Whether a verified pair counts as a true pair kept: ``is_true`` and not wrong."""
+    not_wrong = prediction.precision >= bad_precision
+    return not_wrong and is_true(prediction.image1, prediction.image2)
 
 
 def verified_pair_names(database: Path) -> list[tuple[str, str]]:
@@ -495,17 +501,21 @@ def map_missing(
     """``result`` with a mapping for every mapper and seed of ``options``: those it lacks are
     mapped from its verified database."""
     database = run_database(options.work, result.scene, result.matching, result.method)
-    missing = [
+    mapped = tuple(
+        map_database(database, scene, mapper, gt, options.num_threads, seed)
+        for mapper, seed in _missing_mappings(result, options)
+    )
+    return replace(result, mappings=result.mappings + mapped) if mapped else result
+
+
+def _missing_mappings(result: MethodResult, options: BenchOptions) -> list[tuple[str, int]]:
+    """The (mapper, seed) that ``options`` asks for and ``result`` lacks."""
+    return [
         (mapper, seed)
         for mapper in options.mappers
         for seed in options.mapping_seeds
         if result.mapping(mapper, seed) is None
     ]
-    mapped = tuple(
-        map_database(database, scene, mapper, gt, options.num_threads, seed)
-        for mapper, seed in missing
-    )
-    return replace(result, mappings=result.mappings + mapped) if mapped else result
 
 
 def keep_true_pairs(database: Path, raw: Path, scene: BenchScene, gt: ev.GroundTruth | None) -> int:
@@ -521,8 +531,7 @@ def keep_true_pairs(database: Path, raw: Path, scene: BenchScene, gt: ev.GroundT
         wrong = [
             (p.image1, p.image2)
             for p in predictions
-            if p.verified
-            and (p.precision < bad_precision or not scene.is_true_pair(p.image1, p.image2))
+            if p.verified and not is_true_kept(p, scene.is_true_pair, bad_precision)
         ]
     with colmap.ColmapDatabase(database) as db:
         ids = {image.name: image_id for image_id, image in db.images().items()}
@@ -632,19 +641,17 @@ def run_scene(
                 continue
             if compute and result is not None and not _mappable(result, options):
                 result = None  # its verified database is gone: verify again
-            if result is None:
+            computed = result is None
+            if computed:
                 databases = databases or raw_databases(scene, options)
                 result = run(scene, matching, databases[matching], method, options, gt)
                 write_cached(path, result)  # a kill while mapping keeps the verification
             if compute:
                 mapped = map_missing(result, scene, options, gt)
                 if mapped is not result:
-                    result = mapped
+                    result, computed = mapped, True
                     write_cached(path, result)
-                    log(f"{scene.name} {matching} {method}: {short(result)}")
-                    results.append(result)
-                    continue
-            log(f"{scene.name} {matching} {method}: cached")
+            log(f"{scene.name} {matching} {method}: {short(result) if computed else 'cached'}")
             results.append(result)
     return results
 
@@ -652,13 +659,8 @@ def run_scene(
 def _mappable(result: MethodResult, options: BenchOptions) -> bool:
     """Whether every mapping ``options`` asks for is in ``result`` or can be made from its
     verified database."""
-    complete = all(
-        result.mapping(mapper, seed) is not None
-        for mapper in options.mappers
-        for seed in options.mapping_seeds
-    )
     database = run_database(options.work, result.scene, result.matching, result.method)
-    return complete or database.is_file()
+    return not _missing_mappings(result, options) or database.is_file()
 
 
 def run_benchmark(
@@ -798,6 +800,7 @@ __all__ = [
     "count_predictions",
     "failures",
     "graph_sources",
+    "is_true_kept",
     "keep_true_pairs",
     "landmark_of",
     "map_missing",

@@ -839,16 +839,15 @@ def _stored_geometries(
     verification stores none for uncalibrated pairs, so those are posed here with the
     database's cameras; a pair that cannot be posed is left out (the graph cannot judge it)."""
     stored = {}
-    cameras, images = database.cameras(), database.images()
     for pair_id in set(pair_ids):
         image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
         geometry = database.geometry(image_id1, image_id2)
         if geometry is None or len(geometry.inlier_matches) == 0:
             continue
         if geometry.cam2_from_cam1 is None and not pycolmap.estimate_two_view_geometry_pose(
-            cameras[images[image_id1].camera_id],
+            database.camera_of(image_id1),
             database.keypoints(image_id1),
-            cameras[images[image_id2].camera_id],
+            database.camera_of(image_id2),
             database.keypoints(image_id2),
             geometry,  # a copy read from the database: posing it writes nothing back
         ):
