@@ -305,13 +305,15 @@ def test_the_oracle_keeps_exactly_the_true_pairs_colmap_verified(small_run) -> N
     oracle = gb.run_method(scene, "ratio", raw, "oracle", replace(options, mappers=()), gt)
     true_kept = colmap_row.counts.true_kept
     assert oracle.counts == gb.PairCounts(true_kept, 0, true_kept)
-    # Without ground truth the labels alone decide: every verified pair called false goes.
+    # Without ground truth the labels alone decide: every verified pair called false goes
+    # (labels that call two of them false: the views of this scene all overlap somewhere).
     database = options.work / "labels-oracle.db"
     colmap.fresh_copy(options.work / "runs" / "rendered-3" / "ratio" / "colmap.db", database)
     names = gb.verified_pair_names(database)
-    removed = gb.keep_true_pairs(database, raw, scene, None)
-    assert removed > 0 and removed == sum(not scene.is_true_pair(a, b) for a, b in names)
-    assert all(scene.is_true_pair(a, b) for a, b in gb.verified_pair_names(database))
+    labels = replace(scene, true_pairs=scene.true_pairs - {tuple(sorted(n)) for n in names[:2]})
+    removed = gb.keep_true_pairs(database, raw, labels, None)
+    assert removed == 2 == sum(not labels.is_true_pair(a, b) for a, b in names)
+    assert all(labels.is_true_pair(a, b) for a, b in gb.verified_pair_names(database))
 
 
 def test_pseudo_ground_truth_pairs_are_those_sharing_enough_points() -> None:

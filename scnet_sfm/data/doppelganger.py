@@ -1,11 +1,16 @@
 """Repeated-structure scenes whose every true and false pair is known.
 
-A building stands alone: a box whose front and back walls carry the same photo, and whose two
-side walls carry other photos. Cameras stand on a ring around it and look at its centre. A
-view of the front and a view of the back see the same picture, so SIFT matches them well and
-consistently with one homography, and every such match is wrong: these are the doppelganger
-pairs that pairwise verification accepts and multi-view verification must remove. Views of
-neighbouring walls overlap truly through the corners between them, so the ring closes.
+A building stands on a tiled ground among a few small boxes: its front and back walls carry the
+same photo, its two side walls other photos, and every ground tile and box face its own crop.
+Cameras stand on a ring around it, above its roofline, and look down at its foot. A view of
+the front and a view of the back see the same picture, so SIFT matches them well and
+consistently with one homography, and those matches are wrong: these are the doppelganger
+pairs that pairwise verification accepts and multi-view verification must remove. Such a
+pair may still share some ground (a view from above sees the ground beyond the building), a
+true minority its pairwise model outvotes. Neighbouring views overlap truly, through the
+walls, the ground and the boxes, so the ring closes; the ground and the boxes give every pair
+structure off the walls' planes, without which neither of pycolmap's mappers reconstructs
+the ring even from its true pairs alone (docs/verification.md).
 
 ``write_scene(folder, options)`` renders the views with :mod:`scnet_sfm.data.rendered`'s
 renderer and writes ``images/*.png``, ``gt.json`` (per image ``K``, world-to-camera ``R``,
@@ -24,12 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..epipolar import rotation_from_axis_angle
 from ..errors import ConfigError
 from .rendered import (
     Patch,
     Rendering,
     RenderOptions,
     View,
+    box_faces,
     load_textures,
     transfer_errors,
 )
@@ -56,6 +63,12 @@ class SceneOptions:
             unobservable from the F matrices (view-graph calibration needs it).
         min_covisible_fraction: a pair truly overlaps when at least this share of either
             view's surface pixels is seen by the other.
+        camera_height: height of the ring above the ground (above the building's roofline
+            when larger than its height: the views then see the ground beyond it).
+        aim_height: height above the ground of the point the cameras look at.
+        ground_tiles: the ground is a square of ground_tiles x ground_tiles tiles out to the
+            ring (0: no ground).
+        num_clutter_boxes: small boxes on the ground between the building and the ring.
         seed: the scene's textures, jitter and photometric changes depend on it alone.
         render: photometric ranges and textures (:class:`RenderOptions`).
     """
@@ -68,6 +81,10 @@ class SceneOptions:
     angle_jitter_deg: float = 4.0
     aim_jitter: float = 2.0
     min_covisible_fraction: float = 0.05
+    camera_height: float = 7.0
+    aim_height: float = 1.25
+    ground_tiles: int = 4
+    num_clutter_boxes: int = 6
     seed: int = 0
     render: RenderOptions = field(default_factory=RenderOptions)
 
@@ -76,6 +93,10 @@ class SceneOptions:
             raise ConfigError(f"num_views must be at least 4, got {self.num_views}")
         if self.ring_radius <= max(self.building_size[0], self.building_size[2]) / 2 * 1.5:
             raise ConfigError("ring_radius must keep the cameras well outside the building")
+        if self.camera_height <= 0:
+            raise ConfigError(f"camera_height must be above the ground, got {self.camera_height}")
+        if self.ground_tiles < 0 or self.num_clutter_boxes < 0:
+            raise ConfigError("ground_tiles and num_clutter_boxes must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -111,17 +132,70 @@ def building(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Pat
     return [Patch(origin + top, edge, down, texture) for origin, edge, texture in walls]
 
 
+def _crop(texture: np.ndarray, rng) -> np.ndarray:
+    """A random crop of at least half of each side: every tile its own picture."""
+    height, width = texture.shape
+    rows, cols = (int(rng.uniform(0.5, 1.0) * n) for n in (height, width))
+    row, col = rng.integers(height - rows + 1), rng.integers(width - cols + 1)
+    return np.ascontiguousarray(
+        np.rot90(texture[row : row + rows, col : col + cols], rng.integers(4))
+    )
+
+
+def ground(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patch]:
+    """A square of tiles under the building and the cameras, each tile a different crop: the
+    surface across the walls' planes that makes a pair's geometry more than a homography."""
+    ground_y = options.building_size[1] / 2
+    tiles = options.ground_tiles
+    if not tiles:
+        return []
+    side = 2 * options.ring_radius / tiles
+    patches = []
+    for row in range(tiles):
+        for col in range(tiles):
+            corner = np.array(
+                [-options.ring_radius + col * side, ground_y, -options.ring_radius + row * side]
+            )
+            texture = _crop(textures[rng.integers(len(textures))], rng)
+            patches.append(
+                Patch(corner, np.array([side, 0.0, 0.0]), np.array([0.0, 0.0, side]), texture)
+            )
+    return patches
+
+
+def clutter(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patch]:
+    """Small boxes on the ground between the building and the ring, each face its own crop:
+    structure at other depths than the walls, seen by the few views near it."""
+    ground_y = options.building_size[1] / 2
+    inner = max(options.building_size[0], options.building_size[2]) / 2 * 1.5
+    patches = []
+    for index in range(options.num_clutter_boxes):
+        angle = 2 * math.pi * (index + rng.uniform(0.2, 0.8)) / options.num_clutter_boxes
+        radius = rng.uniform(inner, (inner + options.ring_radius) / 2)
+        half = rng.uniform(0.4, 0.9, size=3)
+        centre = np.array([radius * math.sin(angle), ground_y - half[1], radius * math.cos(angle)])
+        turn = rotation_from_axis_angle(np.array([0.0, rng.uniform(-math.pi, math.pi), 0.0]))
+        patches += box_faces(
+            centre, turn, half, lambda: _crop(textures[rng.integers(len(textures))], rng)
+        )
+    return patches
+
+
 def ring_views(options: SceneOptions, rng) -> list[View]:
-    """Cameras on a horizontal ring, each looking at a point near the building's centre."""
+    """Cameras on a horizontal ring camera_height above the ground, each looking at a point
+    near the building's axis, aim_height above the ground."""
     width, height = options.image_size
     focal = width / 2 / math.tan(math.radians(options.horizontal_fov_deg) / 2)
     K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    ground_y = options.building_size[1] / 2
     views = []
     for index in range(options.num_views):
         jitter = rng.uniform(-1, 1) * options.angle_jitter_deg
         angle = math.radians(360.0 * index / options.num_views + jitter)
         center = options.ring_radius * np.array([math.sin(angle), 0.0, math.cos(angle)])
-        target = rng.uniform(-1, 1, size=3) * options.aim_jitter * np.array([1.0, 0.5, 1.0])
+        center[1] = ground_y - options.camera_height
+        aim = np.array([0.0, ground_y - options.aim_height, 0.0])
+        target = aim + rng.uniform(-1, 1, size=3) * options.aim_jitter * np.array([1.0, 0.5, 1.0])
         forward = (target - center) / np.linalg.norm(target - center)
         right = np.cross(np.array([0.0, 1.0, 0.0]), forward)
         right /= np.linalg.norm(right)
@@ -149,7 +223,10 @@ def write_scene(folder: str | Path, options: SceneOptions | None = None) -> Scen
     folder = Path(folder)
     rng = np.random.default_rng(options.seed)
     render = replace(options.render, image_size=options.image_size)
-    patches = building(load_textures(render), options, rng)
+    textures = load_textures(render)
+    patches = building(textures, options, rng)
+    patches += ground(textures, options, rng)
+    patches += clutter(textures, options, rng)
     views = ring_views(options, rng)
     names = tuple(f"view_{index:03d}.png" for index in range(len(views)))
     renderings = write_views(folder, patches, views, names, render, rng)

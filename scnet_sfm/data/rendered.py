@@ -41,7 +41,7 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from itertools import combinations
@@ -311,6 +311,17 @@ def _box(rng, textures, options: RenderOptions, depth: float, half_view: float) 
     center = np.array([*(rng.uniform(-0.7, 0.7, size=2) * z * half_view), z])
     rotation = rotation_from_axis_angle(np.array([0, rng.uniform(-np.pi, np.pi), 0]))
     half = depth * rng.uniform(0.05, 0.2, size=3)
+    return box_faces(center, rotation, half, lambda: _patch_texture(rng, textures, options))
+
+
+def box_faces(
+    center: np.ndarray,
+    rotation: np.ndarray,
+    half: np.ndarray,
+    texture: Callable[[], np.ndarray],
+) -> list[Patch]:
+    """The six faces of a box (half extents ``half`` along the columns of ``rotation``), each
+    with a texture from ``texture()``, called face by face."""
     faces = []
     for axis in range(3):
         first, second = (axis + 1) % 3, (axis + 2) % 3
@@ -318,7 +329,7 @@ def _box(rng, textures, options: RenderOptions, depth: float, half_view: float) 
             offset = rotation[:, axis] * half[axis] * sign
             u = rotation[:, first] * 2 * half[first]
             v = rotation[:, second] * 2 * half[second]
-            faces.append(_rect(center + offset, u, v, _patch_texture(rng, textures, options)))
+            faces.append(_rect(center + offset, u, v, texture()))
     return faces
 
 
