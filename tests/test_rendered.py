@@ -19,6 +19,7 @@ from scnet_sfm.data.rendered import (
     View,
     label_matches,
     load_textures,
+    render_records,
     render_scene,
     render_view,
     transfer_errors,
@@ -167,9 +168,28 @@ def test_unknown_focal_pairs_carry_the_matrix_of_their_own_coordinates(tmp_path)
     assert checked > 0
 
 
+def test_doppelganger_scenes_give_pairs_whose_consistent_matches_are_labelled_wrong():
+    options = dataclasses.replace(SMALL, doppelganger_fraction=1.0)  # 8 views on a ring
+    records = list(render_records(range(1), options))
+    assert len(records) > 8 and all(r.corr.shape[1] == 4 for r in records)
+    opposite = [r for r in records if _view_separation(r.name) == 4]  # same photo, back wall
+    strongest = max(opposite, key=lambda r: len(r.distances))
+    assert len(strongest.distances) >= 40
+    assert np.mean(strongest.distances >= WRONG_MATCH_DISTANCE) > 0.9
+
+
+def _view_separation(name: str, views: int = 8) -> int:
+    first, second = map(int, name.split("_")[2:4])
+    return min(second - first, views - (second - first))
+
+
 def test_render_options_are_checked():
     with pytest.raises(ConfigError, match="views_per_scene"):
         RenderOptions(views_per_scene=1)
+    with pytest.raises(ConfigError, match="doppelganger_views"):
+        RenderOptions(doppelganger_views=3)
+    with pytest.raises(ConfigError, match="doppelganger_fraction"):
+        RenderOptions(doppelganger_fraction=1.5)
     with pytest.raises(ConfigError, match="texture folder"):
         load_textures(RenderOptions(texture_dirs=("/no/such/folder",)))
 

@@ -38,6 +38,7 @@ from .rendered import (
     View,
     box_faces,
     load_textures,
+    photograph,
     transfer_errors,
 )
 from .scene_folder import IMAGES_NAME, write_views
@@ -217,17 +218,32 @@ def covisible_fraction(view1: View, rendering1: Rendering, view2: View, renderin
     return float(np.isfinite(errors[on_surface]).mean()) if on_surface.any() else 0.0
 
 
+def scene_layout(
+    textures: list[np.ndarray], options: SceneOptions, rng
+) -> tuple[list[Patch], list[View]]:
+    """The building, the ground, the boxes and the ring of cameras."""
+    patches = building(textures, options, rng)
+    patches += ground(textures, options, rng)
+    patches += clutter(textures, options, rng)
+    return patches, ring_views(options, rng)
+
+
+def render_ring(rng, textures: list[np.ndarray], render: RenderOptions):
+    """(views, photos [uint8], renderings) of one scene with ``render.doppelganger_views``
+    cameras, for training pairs (``RenderOptions.doppelganger_fraction``)."""
+    options = SceneOptions(num_views=render.doppelganger_views, image_size=render.image_size)
+    patches, views = scene_layout(textures, options, rng)
+    shots = [photograph(rng, patches, view, render, rng.normal(size=3)) for view in views]
+    return views, [photo for photo, _ in shots], [rendering for _, rendering in shots]
+
+
 def write_scene(folder: str | Path, options: SceneOptions | None = None) -> Scene:
     """Render the scene into ``folder`` (images, gt.json, pairs.json) and return it."""
     options = options or SceneOptions()
     folder = Path(folder)
     rng = np.random.default_rng(options.seed)
     render = replace(options.render, image_size=options.image_size)
-    textures = load_textures(render)
-    patches = building(textures, options, rng)
-    patches += ground(textures, options, rng)
-    patches += clutter(textures, options, rng)
-    views = ring_views(options, rng)
+    patches, views = scene_layout(load_textures(render), options, rng)
     names = tuple(f"view_{index:03d}.png" for index in range(len(views)))
     renderings = write_views(folder, patches, views, names, render, rng)
     true_pairs = frozenset(

@@ -112,6 +112,11 @@ class RenderOptions:
         unknown_focal_fraction: share of pairs normalized with COLMAP's focal guess.
         max_transfer_px: a match is wrong when the exact correspondence is farther than this.
         min_matches: pairs with fewer matches are dropped.
+        doppelganger_fraction: share of scenes that are a repeated-structure ring instead
+            (:mod:`scnet_sfm.data.doppelganger`: a building whose front and back carry one
+            photo, cameras around it), so that the network sees doppelganger pairs, whose
+            matches are consistent and wrong; every pair of its views is matched.
+        doppelganger_views: cameras on such a ring (view i and i + n/2 face opposite walls).
     """
 
     texture_dirs: tuple[str, ...] = ()
@@ -139,6 +144,8 @@ class RenderOptions:
     unknown_focal_fraction: float = 0.25
     max_transfer_px: float = 4.0
     min_matches: int = 16
+    doppelganger_fraction: float = 0.0
+    doppelganger_views: int = 8
 
     @classmethod
     def from_config(
@@ -156,7 +163,16 @@ class RenderOptions:
             raise ConfigError("views_per_scene must be at least 2")
         if min(self.image_size) < 64:
             raise ConfigError(f"image_size must be at least 64 x 64, got {self.image_size}")
-        for name in ("mutual_nn_fraction", "unknown_focal_fraction", "ground_probability"):
+        if self.doppelganger_views < 4:
+            raise ConfigError(
+                f"doppelganger_views must be at least 4, got {self.doppelganger_views}"
+            )
+        for name in (
+            "mutual_nn_fraction",
+            "unknown_focal_fraction",
+            "ground_probability",
+            "doppelganger_fraction",
+        ):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if sum(self.motion_weights) <= 0 or min(self.motion_weights) < 0:
@@ -648,11 +664,17 @@ def render_scene(rng, textures: list[np.ndarray], options: RenderOptions):
     photos, renderings = [], []
     for view in views:
         light = base_light + rng.normal(scale=0.5, size=3)
-        rendering = render_view(patches, view, options)
-        rendering = shade(patches, rendering, light / np.linalg.norm(light))
-        photos.append(photometric(rng, rendering, options))
+        photo, rendering = photograph(rng, patches, view, options, light)
+        photos.append(photo)
         renderings.append(rendering)
     return views, photos, renderings
+
+
+def photograph(rng, patches: list[Patch], view: View, options: RenderOptions, light: np.ndarray):
+    """(photo [uint8], rendering) of one view under a directional light, as a camera records
+    it (:func:`photometric`)."""
+    rendering = shade(patches, render_view(patches, view, options), light / np.linalg.norm(light))
+    return photometric(rng, rendering, options), rendering
 
 
 def scene_records(
@@ -660,7 +682,12 @@ def scene_records(
 ) -> list[PairRecord]:
     """Every labelled pair of scene ``index``; depends only on (seed, index)."""
     rng = np.random.default_rng([seed, index])
-    views, photos, renderings = render_scene(rng, textures, options)
+    if options.doppelganger_fraction and rng.random() < options.doppelganger_fraction:
+        from .doppelganger import render_ring  # it builds on this module
+
+        views, photos, renderings = render_ring(rng, textures, options)
+    else:
+        views, photos, renderings = render_scene(rng, textures, options)
     features = [pipeline.extract(photo) for photo in photos]
     records = []
     for i, j in combinations(range(len(views)), 2):

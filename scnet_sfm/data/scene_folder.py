@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .rendered import Patch, Rendering, RenderOptions, View, photometric, render_view, shade
+from .rendered import Patch, Rendering, RenderOptions, View, photograph
 
 IMAGES_NAME = "images"
 GT_NAME = "gt.json"
@@ -31,11 +31,8 @@ def write_views(
     (folder / IMAGES_NAME).mkdir(parents=True, exist_ok=True)
     renderings = []
     for name, view in zip(names, views, strict=True):
-        light = rng.normal(size=3)
-        rendering = shade(
-            patches, render_view(patches, view, render), light / np.linalg.norm(light)
-        )
-        cv2.imwrite(str(folder / IMAGES_NAME / name), photometric(rng, rendering, render))
+        photo, rendering = photograph(rng, patches, view, render, rng.normal(size=3))
+        cv2.imwrite(str(folder / IMAGES_NAME / name), photo)
         renderings.append(rendering)
     width, height = render.image_size
     truth = {
