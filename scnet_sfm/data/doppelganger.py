@@ -89,6 +89,11 @@ class SceneOptions:
     seed: int = 0
     render: RenderOptions = field(default_factory=RenderOptions)
 
+    @property
+    def ground_y(self) -> float:
+        """The ground's y (y points down; the building's centre is the origin)."""
+        return self.building_size[1] / 2
+
     def __post_init__(self) -> None:
         if self.num_views < 4:
             raise ConfigError(f"num_views must be at least 4, got {self.num_views}")
@@ -133,8 +138,10 @@ def building(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Pat
     return [Patch(origin + top, edge, down, texture) for origin, edge, texture in walls]
 
 
-def _crop(texture: np.ndarray, rng) -> np.ndarray:
-    """A random crop of at least half of each side: every tile its own picture."""
+def _crop(textures: list[np.ndarray], rng) -> np.ndarray:
+    """A random crop of at least half of each side of a random texture, turned by a multiple
+    of 90 degrees: every tile and box face its own picture."""
+    texture = textures[rng.integers(len(textures))]
     height, width = texture.shape
     rows, cols = (int(rng.uniform(0.5, 1.0) * n) for n in (height, width))
     row, col = rng.integers(height - rows + 1), rng.integers(width - cols + 1)
@@ -146,7 +153,7 @@ def _crop(texture: np.ndarray, rng) -> np.ndarray:
 def ground(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patch]:
     """A square of tiles under the building and the cameras, each tile a different crop: the
     surface across the walls' planes that makes a pair's geometry more than a homography."""
-    ground_y = options.building_size[1] / 2
+    ground_y = options.ground_y
     tiles = options.ground_tiles
     if not tiles:
         return []
@@ -157,7 +164,7 @@ def ground(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patch
             corner = np.array(
                 [-options.ring_radius + col * side, ground_y, -options.ring_radius + row * side]
             )
-            texture = _crop(textures[rng.integers(len(textures))], rng)
+            texture = _crop(textures, rng)
             patches.append(
                 Patch(corner, np.array([side, 0.0, 0.0]), np.array([0.0, 0.0, side]), texture)
             )
@@ -167,7 +174,7 @@ def ground(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patch
 def clutter(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patch]:
     """Small boxes on the ground between the building and the ring, each face its own crop:
     structure at other depths than the walls, seen by the few views near it."""
-    ground_y = options.building_size[1] / 2
+    ground_y = options.ground_y
     inner = max(options.building_size[0], options.building_size[2]) / 2 * 1.5
     patches = []
     for index in range(options.num_clutter_boxes):
@@ -176,9 +183,7 @@ def clutter(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patc
         half = rng.uniform(0.4, 0.9, size=3)
         centre = np.array([radius * math.sin(angle), ground_y - half[1], radius * math.cos(angle)])
         turn = rotation_from_axis_angle(np.array([0.0, rng.uniform(-math.pi, math.pi), 0.0]))
-        patches += box_faces(
-            centre, turn, half, lambda: _crop(textures[rng.integers(len(textures))], rng)
-        )
+        patches += box_faces(centre, turn, half, lambda: _crop(textures, rng))
     return patches
 
 
@@ -188,7 +193,7 @@ def ring_views(options: SceneOptions, rng) -> list[View]:
     width, height = options.image_size
     focal = width / 2 / math.tan(math.radians(options.horizontal_fov_deg) / 2)
     K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
-    ground_y = options.building_size[1] / 2
+    ground_y = options.ground_y
     views = []
     for index in range(options.num_views):
         jitter = rng.uniform(-1, 1) * options.angle_jitter_deg
