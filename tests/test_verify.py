@@ -347,7 +347,7 @@ def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_p
     true1 = np.array([camera.img_from_cam(p) for p in points])
     true2 = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
     item = pair_input(np.vstack([true1, noise[60:, :2]]), np.vstack([true2, noise[60:, 2:]]))
-    # The network keeps the true matches and 50 outliers; recollection counts all 600.
+    # The network keeps the true matches and 50 outliers; the final estimate sees all 600.
     logits = np.r_[np.full(60, 3.0), np.full(50, -1.0), np.full(490, -5.0)]
     geometry = decide(FixedCamera(camera), item, logits, VerifyOptions())
     assert geometry is not None
@@ -372,7 +372,7 @@ def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies()
 
 
 def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_is_right():
-    from scnet_sfm.verify.decide import decide, pruned_hypothesis
+    from scnet_sfm.verify.decide import decide, guided_models
 
     camera = pycolmap.Camera(
         model="SIMPLE_PINHOLE", width=1600, height=1200, params=[1400.0, 800.0, 600.0]
@@ -389,16 +389,71 @@ def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_
     # The network ranks the 80 true matches first but is unsure of 1,600 outliers: the cut
     # keeps them all (5 % inliers, hopeless for 7-point samples drawn uniformly).
     logits = np.r_[rng.uniform(0.5, 2.0, 80), rng.uniform(-1.5, 0.4, 1600), np.full(800, -6.0)]
-    inputs = (camera, item.keypoints1, camera, item.keypoints2)
-    pruned = pruned_hypothesis(inputs, item, logits, VerifyOptions())
-    found_by_cut = 0 if pruned is None else np.isin(np.arange(80), pruned.inlier_matches).mean()
-    assert found_by_cut < 0.5
+    # guided_models: uniform samples of the cut first, then PROSAC in the network's order.
+    cut_model, ranked_model = guided_models(item, logits, VerifyOptions())
+    assert cut_model[1][:80].mean() < 0.5
+    assert ranked_model[1][:80].mean() > 0.95
     geometry = decide(FixedCamera(camera), item, logits, VerifyOptions())
     inliers = np.asarray(geometry.inlier_matches)[:, 0]
     assert np.isin(np.arange(80), inliers).mean() > 0.95
     # Seeded: the same pair gets the same geometry again (resume, re-runs).
     again = decide(FixedCamera(camera), item, logits, VerifyOptions())
     assert np.array_equal(np.asarray(again.inlier_matches), np.asarray(geometry.inlier_matches))
+
+
+def _general_pair(rng, num_true, num_outliers):
+    """A 3D scene seen by two cameras: the first ``num_true`` matches true, then outliers."""
+    camera = pycolmap.Camera(
+        model="SIMPLE_PINHOLE", width=1600, height=1200, params=[1400.0, 800.0, 600.0]
+    )
+    points = np.c_[rng.uniform(-3, 3, (num_true, 2)), rng.uniform(8, 14, num_true)]
+    cam2_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(np.array([0.05, 0.2, 0.0])), np.array([-1.5, 0.1, 0.3])
+    )
+    true1 = np.array([camera.img_from_cam(p) for p in points])
+    true2 = np.array([camera.img_from_cam(cam2_from_world * p) for p in points])
+    noise = rng.uniform(0, 1, (num_outliers, 4)) * [1600, 1200, 1600, 1200]
+    item = pair_input(np.vstack([true1, noise[:, :2]]), np.vstack([true2, noise[:, 2:]]))
+    return camera, item
+
+
+def test_the_cut_geometry_collects_the_true_matches_the_network_was_unsure_of():
+    from scnet_sfm.verify.decide import cut_geometry
+
+    camera, item = _general_pair(np.random.default_rng(7), 140, 100)
+    # The cut keeps 100 true matches and the 100 outliers; 40 true ones fall below it.
+    logits = np.r_[np.full(100, 3.0), np.full(40, -5.0), np.full(100, 1.0)]
+    geometry = cut_geometry(FixedCamera(camera), item, logits, VerifyOptions())
+    inliers = np.asarray(geometry.inlier_matches)[:, 0]
+    assert np.isin(np.arange(140), inliers).mean() > 0.95
+    assert np.isin(np.arange(140, 240), inliers).mean() < 0.1
+
+
+def test_a_lost_guided_estimate_falls_back_to_the_cut_geometry(monkeypatch):
+    import importlib
+
+    decide_module = importlib.import_module("scnet_sfm.verify.decide")
+    camera, item = _general_pair(np.random.default_rng(8), 140, 100)
+    logits = np.r_[np.full(140, 3.0), np.full(100, 1.0)]
+    reader, options = FixedCamera(camera), VerifyOptions()
+    kept = decide_module.estimate_pair(reader, item, logits, options)
+    assert len(kept.inlier_matches) > 130
+    # pycolmap's estimate near the guided model settles on another F that keeps a fifth of
+    # the model's inliers (as on a plane, where many F fit): the cut's own RANSAC is tried,
+    # and its geometry explains more raw matches.
+    lost = decide_module.model_geometry(reader, item, *guided(item, logits, options), options)
+    lost.F = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # x-axis motion
+    lost.inlier_matches = np.asarray(lost.inlier_matches)[:28]
+    assert decide_module.explained_matches(lost, item, options).sum() < 100
+    monkeypatch.setattr(decide_module, "model_geometry", lambda *args: lost)
+    geometry = decide_module.estimate_pair(reader, item, logits, options)
+    assert len(geometry.inlier_matches) > 130
+
+
+def guided(item, logits, options):
+    from scnet_sfm.verify.decide import guided_models
+
+    return max(guided_models(item, logits, options), key=lambda model: model[1].sum())
 
 
 def test_a_geometry_without_a_model_explains_exactly_its_own_inliers():

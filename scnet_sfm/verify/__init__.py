@@ -17,10 +17,11 @@ network scores the others.
 Inlier modes:
 - ``threshold``: the paper's rule, logit > ``logit_threshold``; pycolmap then estimates E / F / H
   and the configuration on those inliers only.
-- ``hybrid``: two hypotheses guided by SC-Net, pycolmap's robust estimator on the matches
-  it keeps (logit > ``prune_threshold``, a looser cut) and PROSAC over all matches in its
-  order; the one that explains more raw matches is completed with every raw match it
-  explains, so the final inliers agree with one geometric model.
+- ``hybrid``: two fundamental matrices found by OpenCV's USAC with SC-Net's guidance, from
+  uniform samples of the matches it keeps (logit > ``prune_threshold``, a looser cut) and by
+  PROSAC over all matches in its order; pycolmap estimates the geometry on the raw matches near
+  the one that explains more of them (where that estimate loses the model, pycolmap's own
+  RANSAC on the cut is tried too), so the final inliers agree with one geometric model.
 
 In both modes a geometry is kept only if chance could not have produced it: random matches would
 reach its inlier count with probability below ``max_chance_probability`` (see

@@ -28,14 +28,16 @@ from ..two_view import (
 )
 from .options import VerifyOptions
 
-# Share of a pruned-set homography's inliers that the model of all raw matches must
-# explain to replace it (see prefer_full_set).
-PLANAR_AGREEMENT = 0.9
-# A decisive pair's geometry is estimated on the matches within this multiple of the RANSAC
-# threshold of its probe's model: wide enough to hold the true matches that a slightly-off
-# probe model puts just past the threshold, and it leaves the outliers out, as the network's
-# cut would (docs/performance.md measures it against the network's path).
-DECISIVE_REACH = 2.0
+# A pair's geometry is estimated on the matches within this multiple of the RANSAC threshold
+# of the fundamental matrix that found it (the cascade's probe, or the network-guided model):
+# wide enough to hold the true matches that a slightly-off model puts just past the threshold,
+# and it leaves the outliers out, as the network's cut would (docs/performance.md measures it).
+MODEL_REACH = 2.0
+# Where pycolmap's estimate on the matches near a network-guided model keeps fewer than this
+# share of the model's inliers, the matches hardly fix a fundamental matrix (most of them on
+# one plane: many F explain them, and pycolmap's samples settle on a worse one), and its own
+# RANSAC on the network's cut is tried as well (docs/performance.md: indoor frames).
+LOST_MODEL_SHARE = 0.8
 # A pair whose best fundamental matrix explains fewer than this share of COLMAP's 15 inliers
 # cannot be verified by any path; the share leaves room for OpenCV's and pycolmap's residuals
 # to disagree at the threshold (docs/verification.md: the probes of the pairs either path
@@ -99,8 +101,8 @@ def decide_without_network(
         return Decided(None)
     if inliers.sum() < max(options.decisive_inlier_ratio * len(usable), floor):
         return None
-    geometry = decisive_geometry(reader, item, matrix, inliers, options)
-    return None if geometry is None else Decided(geometry)
+    geometry = model_geometry(reader, item, matrix, inliers, options)
+    return Decided(geometry) if passes_chance_test(reader, item, geometry, options) else None
 
 
 def _trials_to_find(inliers: int, matches: int, miss: float) -> int:
@@ -113,36 +115,40 @@ def _trials_to_find(inliers: int, matches: int, miss: float) -> int:
     return 1 if clean >= 1 else math.ceil(math.log(miss) / math.log1p(-clean))
 
 
-def decisive_geometry(
+def model_geometry(
     reader: PairReader,
     item: PairInput,
     matrix: np.ndarray,
     inliers: np.ndarray,
     options: VerifyOptions,
 ) -> pycolmap.TwoViewGeometry | None:
-    """The geometry of a pair whose probe (fundamental ``matrix``, ``inliers`` over the usable
-    matches) explains most of its matches; None when pycolmap finds none that passes, and
-    the network decides.
+    """The geometry of a pair whose fundamental ``matrix`` (``inliers`` over the usable
+    matches) was found by OpenCV's USAC: the cascade's probe, or the network-guided model of
+    :func:`estimate_pair`; None when pycolmap finds none that passes the inlier floor.
 
-    pycolmap estimates the geometry on the matches within ``DECISIVE_REACH`` x the threshold
-    of the probe's model, which leaves the outliers out as the network's cut does. Where that
-    is a homography, an epipolar model of the probe's inliers replaces it when it explains
-    more raw matches: COLMAP calls a facade scene PLANAR and would keep only the facade's
-    matches (:func:`prefer_full_set` says the same for the network's path). The chance test
-    applies as in :func:`decide`.
+    pycolmap estimates the geometry on the matches within ``MODEL_REACH`` x the threshold of
+    the matrix, which leaves the outliers out, so its configuration, E / F / H and pose are
+    COLMAP's for that one model. Where that is a homography, an epipolar model of the matrix's
+    own inliers replaces it when it explains more raw matches: COLMAP calls a facade scene
+    PLANAR and would keep only the facade's matches.
     """
     usable = item.pair.matches[item.valid]
     inputs = estimation_inputs(reader, item)
-    error = sampson_error(matrix, item.keypoints1[usable[:, 0]], item.keypoints2[usable[:, 1]])
-    near = np.nan_to_num(error, nan=np.inf) < (DECISIVE_REACH * options.geometry.max_error_px) ** 2
+    near = _sampson_below(matrix, item, MODEL_REACH * options.geometry.max_error_px)
     candidates = [estimate_geometry(*inputs, usable[near], options.geometry)]
     if is_homography(candidates[0]):
         candidates.append(estimate_geometry(*inputs, usable[inliers], options.geometry))
     verified = [g for g in candidates if is_verified(g, options.geometry)]
     if not verified:
         return None
-    geometry = max(verified, key=lambda g: explained_matches(g, item, options).sum())
-    return geometry if passes_chance_test(reader, item, geometry, options) else None
+    return max(verified, key=lambda g: explained_matches(g, item, options).sum())
+
+
+def _sampson_below(matrix: np.ndarray, item: PairInput, max_error_px: float) -> np.ndarray:
+    """Mask over the usable matches: Sampson distance to ``matrix`` below ``max_error_px``."""
+    usable = item.pair.matches[item.valid]
+    error = sampson_error(matrix, item.keypoints1[usable[:, 0]], item.keypoints2[usable[:, 1]])
+    return np.nan_to_num(error, nan=np.inf) < max_error_px**2
 
 
 def passes_chance_test(
@@ -192,71 +198,62 @@ def estimate_pair(
     """The pair's geometry by the inlier mode, or None when it has too few inliers.
 
     threshold: pycolmap's estimator on the matches with logit > ``logit_threshold``, written
-    with exactly those inliers. hybrid: the better of two network-guided hypotheses (see
-    :func:`pruned_hypothesis` and :func:`ranked_hypothesis`), the one that explains more raw
-    matches, which is how RANSAC itself ranks models.
+    with exactly those inliers. hybrid: the network-guided fundamental matrix that explains
+    more usable raw matches (:func:`guided_models`), estimated by pycolmap as the cascade's
+    probe is (:func:`model_geometry`); where that estimate loses the model (fewer than
+    ``LOST_MODEL_SHARE`` of its inliers), also pycolmap's own RANSAC on the network's cut
+    (:func:`cut_geometry`), and the one that explains more raw matches is written.
     """
-    inputs = estimation_inputs(reader, item)
     if options.mode == "threshold":
         keep = (logits > options.logit_threshold) & item.valid
         if keep.sum() < options.geometry.min_num_inliers:
             return None
+        inputs = estimation_inputs(reader, item)
         geometry = geometry_from_inliers(*inputs, item.pair.matches[keep], options.geometry)
         return geometry if is_verified(geometry, options.geometry) else None
-    hypotheses = [
-        hypothesis
-        for hypothesis in (
-            pruned_hypothesis(inputs, item, logits, options),
-            ranked_hypothesis(inputs, item, logits, options),
-        )
-        if hypothesis is not None
-    ]
-    return max(hypotheses, key=lambda g: explained_matches(g, item, options).sum(), default=None)
-
-
-def pruned_hypothesis(
-    inputs: tuple, item: PairInput, logits: np.ndarray, options: VerifyOptions
-) -> pycolmap.TwoViewGeometry | None:
-    """pycolmap's robust estimator on the matches with logit > ``prune_threshold``.
-
-    A homography found there may give way to COLMAP's model of all raw matches
-    (:func:`prefer_full_set`); the result is then completed by :func:`recollect`.
-    """
-    keep = (logits > options.prune_threshold) & item.valid
-    if keep.sum() < options.geometry.min_num_inliers:
+    models = guided_models(item, logits, options)
+    if not models:
         return None
-    geometry = estimate_geometry(*inputs, item.pair.matches[keep], options.geometry)
-    if not is_verified(geometry, options.geometry):
-        return None
-    if is_homography(geometry):
-        geometry = prefer_full_set(inputs, item, geometry, options)
-    return recollect(inputs, item, geometry, options)
-
-
-def ranked_hypothesis(
-    inputs: tuple, item: PairInput, logits: np.ndarray, options: VerifyOptions
-) -> pycolmap.TwoViewGeometry | None:
-    """PROSAC over all matches in the network's order, then pycolmap on its inliers.
-
-    No cut is needed: PROSAC draws its first samples from the most confident matches and
-    widens the pool gradually, so it finds the model when the network ranks the true matches
-    first even where a fixed cut keeps too many outliers for uniform sampling (a 7-point
-    sample from a set with 20 % inliers is clean once in 80,000 draws). Completed by
-    :func:`recollect`, so configuration and inliers are still COLMAP's.
-    """
-    usable = np.flatnonzero(item.valid)
-    if len(usable) < options.geometry.min_num_inliers:
-        return None
-    ranked = item.pair.matches[usable[np.argsort(-logits[usable], kind="stable")]]
-    _, inliers = usac_fundamental(
-        item.keypoints1, item.keypoints2, ranked, options.geometry, ranked=True
-    )
+    matrix, inliers = max(models, key=lambda model: model[1].sum())
     if inliers.sum() < options.geometry.min_num_inliers:
         return None
-    geometry = estimate_geometry(*inputs, ranked[inliers], options.geometry)
-    if not is_verified(geometry, options.geometry):
-        return None
-    return recollect(inputs, item, geometry, options)
+    geometry = model_geometry(reader, item, matrix, inliers, options)
+    if geometry is None or len(geometry.inlier_matches) >= LOST_MODEL_SHARE * inliers.sum():
+        return geometry
+    fallback = cut_geometry(reader, item, logits, options)
+    candidates = [g for g in (geometry, fallback) if g is not None]
+    return max(candidates, key=lambda g: explained_matches(g, item, options).sum())
+
+
+def guided_models(
+    item: PairInput, logits: np.ndarray, options: VerifyOptions
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Fundamental matrices found by OpenCV's USAC with SC-Net's guidance, each with its
+    inliers over the usable matches: one from uniform samples of the matches the network
+    keeps (logit > ``prune_threshold``), one from PROSAC over all matches in its order.
+
+    The two fail differently. The cut needs no ranking, but where it keeps too many outliers
+    uniform 7-point samples are hopeless (from 20 % inliers one in 80,000 is clean); PROSAC
+    draws its first samples from the matches the network trusts most, so it finds the model
+    when the ranking puts true matches first, whatever the cut keeps.
+    """
+    usable = np.flatnonzero(item.valid)
+    kept = usable[logits[usable] > options.prune_threshold]
+    ranked = usable[np.argsort(-logits[usable], kind="stable")]
+    models = []
+    for subset, is_ranked in ((kept, False), (ranked, True)):
+        if len(subset) < options.geometry.min_num_inliers:
+            continue
+        matrix, _ = usac_fundamental(
+            item.keypoints1,
+            item.keypoints2,
+            item.pair.matches[subset],
+            options.geometry,
+            ranked=is_ranked,
+        )
+        if matrix is not None:
+            models.append((matrix, _sampson_below(matrix, item, options.geometry.max_error_px)))
+    return models
 
 
 def explained_matches(
@@ -269,15 +266,20 @@ def explained_matches(
     return explained & item.valid
 
 
-def recollect(
-    inputs: tuple, item: PairInput, geometry: pycolmap.TwoViewGeometry, options: VerifyOptions
-) -> pycolmap.TwoViewGeometry:
-    """Every raw match the model explains, estimated once more.
-
-    The hypothesis was found on a subset, which may lack true inliers the network was unsure
-    of; on the nearly outlier-free set of explained matches pycolmap's estimate is COLMAP's
-    for that one model. Kept only if it has at least as many inliers.
-    """
+def cut_geometry(
+    reader: PairReader, item: PairInput, logits: np.ndarray, options: VerifyOptions
+) -> pycolmap.TwoViewGeometry | None:
+    """pycolmap's robust estimator on the matches with logit > ``prune_threshold``, estimated
+    once more on every usable raw match its model explains (kept when that has at least as
+    many inliers: the cut may lack true matches the network was unsure of); None when no
+    geometry passes the inlier floor."""
+    kept = (logits > options.prune_threshold) & item.valid
+    if kept.sum() < options.geometry.min_num_inliers:
+        return None
+    inputs = estimation_inputs(reader, item)
+    geometry = estimate_geometry(*inputs, item.pair.matches[kept], options.geometry)
+    if not is_verified(geometry, options.geometry):
+        return None
     explained = explained_matches(geometry, item, options)
     refined = estimate_geometry(*inputs, item.pair.matches[explained], options.geometry)
     if is_verified(refined, options.geometry) and len(refined.inlier_matches) >= len(
@@ -285,30 +287,3 @@ def recollect(
     ):
         return refined
     return geometry
-
-
-def prefer_full_set(
-    inputs: tuple, item: PairInput, planar: pycolmap.TwoViewGeometry, options: VerifyOptions
-) -> pycolmap.TwoViewGeometry:
-    """COLMAP's geometry of all raw matches instead of a homography found on the pruned ones,
-    when it explains nearly all of that homography's inliers (so it is not the outliers' model).
-
-    An epipolar model wins outright: COLMAP calls a pair PLANAR when the homography's inliers
-    are most of the epipolar model's, and pruning can drop the off-plane inliers the network
-    is least sure of and tip that ratio; the facade of a 3D scene then looks planar and only
-    the facade's matches would be kept. A homography wins when it has more inliers: it is the
-    same plane, and in a nearly planar scene the consensus on all matches estimates it better
-    than the consensus on a subset.
-    """
-    full = estimate_geometry(*inputs, item.pair.matches[item.valid], options.geometry)
-    if not is_verified(full, options.geometry):
-        return planar
-    inliers = np.asarray(planar.inlier_matches)
-    agree = consistent_matches(
-        full, item.keypoints1, item.keypoints2, inliers, options.geometry.max_error_px
-    )
-    if agree.mean() < PLANAR_AGREEMENT:
-        return planar
-    if is_homography(full) and len(full.inlier_matches) <= len(inliers):
-        return planar
-    return full

@@ -25,9 +25,9 @@ class VerifyOptions:
         weights: SC-Net weights file; None uses the weights shipped with the package.
         mode: ``hybrid`` (default; docs/verification.md says why) or ``threshold``.
         logit_threshold: inlier cut of the ``threshold`` mode (paper: 0).
-        prune_threshold: keep cut of the ``hybrid`` mode's pruned hypothesis; below 0 so that
-            borderline inliers reach the robust estimator, which then decides (the PROSAC
-            hypothesis uses the network's order instead, no cut).
+        prune_threshold: keep cut of the ``hybrid`` mode's uniformly sampled model; below 0 so
+            that borderline inliers reach the robust estimator, which then decides (the PROSAC
+            model uses the network's order instead, no cut).
         geometry: pycolmap estimation options (COLMAP's defaults: 15 inliers, 4 px).
         max_chance_probability: a geometry whose inlier count random matches would reach with
             at least this probability is rejected; 1 turns the test off (COLMAP's behaviour).
