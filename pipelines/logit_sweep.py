@@ -1,5 +1,5 @@
 """SC-Net as a classifier of raw matches, for the model card (docs/training.md): the paper's
-Fig. 4 measure and the share of matches that verify's pruned hypothesis keeps.
+Fig. 4 measure and the share of matches that verify's cut keeps.
 
     nice python pipelines/logit_sweep.py \
         --scene fountain-mnn=RAW.db:strecha/fountain-P11/gt.json \
@@ -11,8 +11,8 @@ Ground truth is a ``gt.json`` (Strecha, rendered scenes) or a sparse model folde
 ground truth), as ``scnet-sfm evaluate --gt`` reads it. Per scene and weights, over the pairs
 with ground-truth overlap: the best mean per-pair F of ``logit > t`` over the sweep's
 thresholds and its ``t``, the F at ``logit > 0`` (the paper's rule), and, pooled over every
-scored pair, the share of raw matches above ``VerifyOptions.prune_threshold`` (what the pruned
-hypothesis's RANSAC searches) next to the share that are true.
+scored pair, the share of raw matches above ``VerifyOptions.prune_threshold`` (what the uniformly
+sampled guided model searches) next to the share that are true.
 """
 
 import zlib  # noqa: F401  (before pycolmap; see scnet_sfm/__init__.py)
