@@ -469,6 +469,31 @@ def test_a_geometry_without_a_model_explains_exactly_its_own_inliers():
     assert explained.tolist() == [True, False, True, False]
 
 
+def test_pairs_scored_in_the_pool_get_the_geometries_of_one_thread(
+    synthetic_scene, tiny_weights, tmp_path
+):
+    """With several threads the pool scores pairs side by side (each alone, one torch thread):
+    every written geometry and every logit handed to on_pair is what one thread gives."""
+    from scnet_sfm.colmap import fresh_copy
+
+    options = VerifyOptions(weights=tiny_weights, use_graph=False, cascade=False)
+    written, logits = [], []
+    for threads in (1, 2):
+        path = tmp_path / f"threads-{threads}.db"
+        fresh_copy(synthetic_scene.database_path, path)
+        seen = {}
+
+        def on_pair(item, pair_logits, geometry, seen=seen):
+            seen[item.pair.pair_id] = pair_logits.tobytes()
+
+        run = VerifyRun(num_threads=threads, batch_size=4, progress=False, backup=False)
+        verify_database(path, options, run, on_pair=on_pair)
+        written.append(written_inliers(path))
+        logits.append(seen)
+    assert written[0] == written[1] and len(written[0]) > 0
+    assert logits[0] == logits[1] and len(logits[0]) > 0
+
+
 def test_logits_do_not_depend_on_torch_threads(synthetic_scene, tiny_weights):
     """The network runs on one CPU thread whatever the process set, so that another machine's
     core count cannot reorder PROSAC's near ties."""

@@ -49,7 +49,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -74,7 +74,7 @@ from .graph import (
     reverify_rejected,
 )
 from .options import MODES, VerifyOptions, VerifyRun
-from .predict import load_model, predict_logits
+from .predict import load_model, one_cpu_thread, predict_logits, score_pair
 from .shards import (
     DecidedPair,
     Shard,
@@ -494,16 +494,22 @@ def run_batches(source, model, todo, options, run, device, report, on_pair, writ
     Each batch goes through three steps: the cascade's decisions in the thread pool
     (:func:`probe_chunk`), the network on the pairs it left (:func:`submit_chunk`, which
     starts their decisions in the pool) and the verdicts (:func:`finish_chunk`). With more
-    than one thread every step works one batch ahead of the next, so the network scores
-    batch k + 1 while the pool estimates batch k and probes batch k + 2: on a CPU the network
-    and the estimation take comparable time. With one thread they take turns, so that a
-    process given one core (a torchrun rank among as many as there are cores) uses one.
-    Each pair's result is the same either way.
+    than one thread every step works one batch ahead of the next. On a GPU the network scores
+    batch k + 1 while the pool estimates batch k and probes batch k + 2; on a CPU the pool's
+    threads score pairs too, each pair alone on one torch thread, so the network and the
+    estimation of other pairs share every core (once the estimation got cheaper than the
+    network, a network confined to the main thread left a core idle). With one thread the
+    steps take turns, so that a process given one core (a torchrun rank among as many as there
+    are cores) uses one. Each pair's result is the same either way.
     """
     reader = PairReader(source)
     threads = run.num_threads or os.cpu_count() or 1
     ahead = 1 if threads > 1 else 0
-    with progress_bar(len(todo), run.progress) as progress, ThreadPoolExecutor(threads) as pool:
+    with (
+        progress_bar(len(todo), run.progress) as progress,
+        ThreadPoolExecutor(threads) as pool,
+        one_cpu_thread(device),
+    ):
         probed = (
             probe_chunk(pool, reader, list(source.iter_pairs(chunk_ids)), options)
             for chunk_ids in batches(todo, run.batch_size)
@@ -615,24 +621,41 @@ def probe_chunk(pool: ThreadPoolExecutor, reader, chunk, options):
 
 
 def submit_chunk(pool: ThreadPoolExecutor, model, reader, probed, device, options):
-    """Score the batch's pairs that the cascade left undecided and start deciding them in the
-    pool; returns what :func:`collect_chunk` needs.
+    """Start scoring and deciding the batch's pairs that the cascade left undecided; returns
+    what :func:`collect_chunk` needs.
 
-    Pairs are decided in parallel threads (pycolmap's estimator releases the GIL, and each
-    estimation is seeded, so results do not depend on the thread count or on the overlap).
+    On a GPU the network scores them here, one pair at a time, and their decisions start in
+    the pool; on a CPU each pair is scored and decided in the pool (:func:`scored_decision`).
+    Pairs are decided in parallel threads (pycolmap's estimator, OpenCV's and torch's kernels
+    release the GIL, each estimation is seeded and each pair is scored alone on one thread,
+    so results do not depend on the thread count or on the overlap).
     """
     chunk, inputs, probes = probed
     verdicts = [probe.result() if probe is not None else None for probe in probes]
     undecided = [item for item, verdict in zip(inputs, verdicts, strict=True) if verdict is None]
-    scores = iter(predict_logits(model, undecided, device) if undecided else [])
+    on_gpu = device.type != "cpu"
+    scores = iter(predict_logits(model, undecided, device) if undecided and on_gpu else [])
     outcomes = []
     for item, verdict in zip(inputs, verdicts, strict=True):
         if verdict is not None:
-            outcomes.append((item, None, verdict.geometry))
+            outcomes.append((item, verdict.geometry))
+        elif on_gpu:
+            outcomes.append((item, pool.submit(decision_of, reader, item, next(scores), options)))
         else:
-            logits = next(scores)
-            outcomes.append((item, logits, pool.submit(decide, reader, item, logits, options)))
+            task = pool.submit(scored_decision, model, reader, item, device, options)
+            outcomes.append((item, task))
     return chunk, outcomes
+
+
+def scored_decision(model, reader, item: PairInput, device, options: VerifyOptions):
+    """(logits, geometry) of one pair scored on the CPU in the calling thread (torch is limited
+    to one thread for the whole run: :func:`run_batches`)."""
+    return decision_of(reader, item, score_pair(model, item.corr, device), options)
+
+
+def decision_of(reader, item: PairInput, logits, options: VerifyOptions):
+    """(logits, geometry) of one scored pair (:func:`scnet_sfm.verify.decide.decide`)."""
+    return logits, decide(reader, item, logits, options)
 
 
 def collect_chunk(submitted, on_pair) -> list[DecidedPair]:
@@ -641,9 +664,9 @@ def collect_chunk(submitted, on_pair) -> list[DecidedPair]:
     too small to score counts as scored: it is rejected."""
     chunk, outcomes = submitted
     decided = {}
-    for item, logits, outcome in outcomes:
-        by_cascade = logits is None  # outcome: the cascade's geometry, else a decide() future
-        geometry = outcome if by_cascade else outcome.result()
+    for item, outcome in outcomes:
+        by_cascade = not isinstance(outcome, Future)  # the cascade's geometry, or None
+        logits, geometry = (None, outcome) if by_cascade else outcome.result()
         scored = by_cascade or has_scores(logits)
         decided[item.pair.pair_id] = geometry, scored, by_cascade
         if on_pair is not None:
