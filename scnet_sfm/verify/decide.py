@@ -79,7 +79,7 @@ def decide_without_network(
     A probe of uniform samples looks for a fundamental matrix of all usable matches. When its
     inliers are at least ``options.decisive_inlier_ratio`` of them, uniform sampling has found
     the model (a 7-point sample of 60 % inliers is clean once in 36 draws) and a ranking
-    cannot find a better one: :func:`decisive_geometry`. When the pair has so few matches that
+    cannot find a better one: :func:`model_geometry`. When the pair has so few matches that
     the probe can afford the samples that would find any model of COLMAP's minimum inlier
     count (a clean 7-point sample of 15 among 25 matches comes within 244 draws with
     probability 1 - 1e-3, among 40 within 6,621) and its best model stays below
