@@ -49,7 +49,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -637,13 +637,15 @@ def submit_chunk(pool: ThreadPoolExecutor, model, reader, probed, device, option
     scores = iter(predict_logits(model, undecided, device) if undecided and on_gpu else [])
     outcomes = []
     for item, verdict in zip(inputs, verdicts, strict=True):
+        # Each outcome is a call that gives (logits, geometry): logits None for the cascade's.
         if verdict is not None:
-            outcomes.append((item, verdict.geometry))
+            outcomes.append((item, lambda geometry=verdict.geometry: (None, geometry)))
         elif on_gpu:
-            outcomes.append((item, pool.submit(decision_of, reader, item, next(scores), options)))
+            task = pool.submit(decision_of, reader, item, next(scores), options)
+            outcomes.append((item, task.result))
         else:
             task = pool.submit(scored_decision, model, reader, item, device, options)
-            outcomes.append((item, task))
+            outcomes.append((item, task.result))
     return chunk, outcomes
 
 
@@ -665,8 +667,8 @@ def collect_chunk(submitted, on_pair) -> list[DecidedPair]:
     chunk, outcomes = submitted
     decided = {}
     for item, outcome in outcomes:
-        by_cascade = not isinstance(outcome, Future)  # the cascade's geometry, or None
-        logits, geometry = (None, outcome) if by_cascade else outcome.result()
+        logits, geometry = outcome()
+        by_cascade = logits is None
         scored = by_cascade or has_scores(logits)
         decided[item.pair.pair_id] = geometry, scored, by_cascade
         if on_pair is not None:
