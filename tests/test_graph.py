@@ -76,45 +76,55 @@ class LabelledGraph:
         return counts, {v.pair_id: v for v in decision.verdicts}
 
 
+RING_AZIMUTHS = np.arange(40) * 9.0  # of the ring's images 1-40, by index 0-39
+
+
+def azimuth_gap(i: int, j: int) -> float:
+    """Degrees of azimuth between ring images of indices i and j."""
+    return abs((RING_AZIMUTHS[j] - RING_AZIMUTHS[i] + 180) % 360 - 180)
+
+
+def true_ring(rng: np.random.Generator, noise_deg: float):
+    """Images 1-40 on a circle around a building, all looking at it, and their true pairs
+    (images within 40 degrees of azimuth: 170 pairs); also the world-to-camera rotations, by
+    index 0-39."""
+    # Camera axes: x along the circle, y down, z towards the building (world z up).
+    facing = np.array([[0.0, 1, 0], [0, 0, -1], [-1, 0, 0]])
+    world_to_camera = [perturbed(facing @ about_z(-a), 3, rng) for a in RING_AZIMUTHS]
+    graph = LabelledGraph([], {})
+    for i in range(40):
+        for j in range(i + 1, 40):
+            if azimuth_gap(i, j) <= 40:
+                relative = perturbed(world_to_camera[j] @ world_to_camera[i].T, noise_deg, rng)
+                graph.add(i + 1, j + 1, relative, "true", rng.integers(100, 400))
+    return graph, world_to_camera
+
+
 def ring_scene(seed: int, noise_deg: float = 1.0) -> LabelledGraph:
     """Images 1-40 on a circle around a building with four equal facades, all looking at it.
 
     - true pairs: images within 40 degrees of azimuth (about 4 on each side), 170 pairs;
     - doppelganger block: images 1-5 matched to those 80-100 degrees further on as if the
-      building were turned by 90 degrees (15 pairs). They agree with each other, so every
-      triangle through them closes; only the loop around the building contradicts them, and
-      a fold that suited them would have to break about 20 true pairs of the ring;
+      building were turned by 90 degrees (15 pairs, as many inliers as true pairs). They agree
+      with each other, so every triangle through them closes; only the loop around the
+      building contradicts them, and a fold that suited them would have to break about 20
+      true pairs of the ring;
     - 15 pairs of far-apart images with random rotations (unrelated photos);
     - a second landmark, images 111-115, tied to image 4 by 2 random pairs;
     - bridges: image 101 seen only with image 2, and a chain 102-103 hanging off image 7.
     """
     rng = np.random.default_rng(seed)
-    azimuths = np.arange(40) * 9.0
-    # Camera axes: x along the circle, y down, z towards the building (world z up).
-    facing = np.array([[0.0, 1, 0], [0, 0, -1], [-1, 0, 0]])
-    world_to_camera = [perturbed(facing @ about_z(-a), 3, rng) for a in azimuths]
-    graph = LabelledGraph([], {})
-
-    def true_pair(i: int, j: int) -> None:
-        relative = world_to_camera[j] @ world_to_camera[i].T
-        graph.add(i + 1, j + 1, perturbed(relative, noise_deg, rng), "true", rng.integers(100, 400))
-
-    def apart(i: int, j: int) -> float:
-        return abs((azimuths[j] - azimuths[i] + 180) % 360 - 180)
-
-    for i in range(40):
-        for j in range(i + 1, 40):
-            if apart(i, j) <= 40:
-                true_pair(i, j)
+    graph, world_to_camera = true_ring(rng, noise_deg)
     turn = about_z(90)
     for i in range(5):
         for j in range(40):
-            if 80 <= (azimuths[j] - azimuths[i]) % 360 <= 100:
+            if 80 <= (RING_AZIMUTHS[j] - RING_AZIMUTHS[i]) % 360 <= 100:
                 fake = world_to_camera[j] @ turn @ world_to_camera[i].T
-                graph.add(i + 1, j + 1, perturbed(fake, noise_deg, rng), "doppelganger", 300)
+                fake = perturbed(fake, noise_deg, rng)
+                graph.add(i + 1, j + 1, fake, "doppelganger", rng.integers(100, 400))
     while sum(label == "random" for label in graph.labels.values()) < 15:
         i, j = rng.choice(40, 2, replace=False)
-        if apart(i, j) > 40:
+        if azimuth_gap(i, j) > 40:
             graph.add(i + 1, j + 1, random_rotation(rng), "random", rng.integers(30, 200))
     for image_id1, image_id2 in ((2, 101), (7, 102), (102, 103)):
         graph.add(image_id1, image_id2, random_rotation(rng), "bridge")
@@ -150,6 +160,26 @@ def test_a_doppelganger_block_closes_its_triangles_and_averaging_finds_it() -> N
     assert np.median([v.belief for v in block]) > 0.99
     assert all(not v.kept and v.reason == ROTATION for v in block)
     assert all(80 < v.rotation_error_deg < 100 for v in block)
+
+
+@pytest.mark.parametrize("block_images", [8, 16])
+def test_a_block_of_many_weak_pairs_does_not_turn_the_world(block_images: int) -> None:
+    """A front and back with the same face: the first images of the ring matched to the ones
+    opposite as if the building were turned by 180 degrees, 3 pairs each with 30 inliers (the
+    true pairs have 100-400). Averaging that weighed all pairs alike kept the whole block (24 and
+    48 pairs) and cut 20 true pairs of the ring instead."""
+    rng = np.random.default_rng(0)
+    graph, world_to_camera = true_ring(rng, noise_deg=1.0)
+    for i in range(block_images):
+        for j in range(40):
+            if 170 <= (RING_AZIMUTHS[j] - RING_AZIMUTHS[i]) % 360 <= 190:
+                fake = world_to_camera[j] @ about_z(180) @ world_to_camera[i].T
+                fake = perturbed(fake, 1.0, rng)
+                graph.add(i + 1, j + 1, fake, "doppelganger", 30)
+    counts, _ = graph.outcome()
+    total = Counter(graph.labels.values())
+    assert total["doppelganger"] == 3 * block_images
+    assert counts == {("true", True): total["true"], ("doppelganger", False): 3 * block_images}
 
 
 def random_view_graph(num_images: int, pair_share: float, wrong_share: float, seed: int):

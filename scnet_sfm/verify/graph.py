@@ -23,8 +23,9 @@ functions, used in this order:
      twice, matched to many others), while several pairs that cannot all be right because
      strong pairs between their other ends close (many photos of one landmark matched to
      one photo of another) all lose it.
-  2. Rotation averaging (``pycolmap.run_rotation_averaging``: L1, then IRLS) on each
-     connected component of the believed pairs, and GLOMAP's filter: a pair is kept when its
+  2. Rotation averaging (``pycolmap.run_rotation_averaging``: L1, then IRLS, each pair's
+     residual weighed by its ``GraphPair.weight``) on each connected component of the
+     believed pairs, and GLOMAP's filter: a pair is kept when its
      relative rotation is within a threshold of what the global rotations predict (the
      larger of ``max_rotation_error_deg`` and ``rotation_error_scale`` x the median error of
      the kept pairs: rotations of internet photos with guessed focal lengths are off by
@@ -52,8 +53,8 @@ What rotations cannot see or settle:
   that needs translations or tracks;
 - a wrong pair that is a bridge (the only link between two landmarks);
 - a block of mutually consistent wrong pairs that outweighs the true pairs on the cycles
-  through it (where the block is the smaller set, averaging finds the truth, as
-  tests/test_graph.py shows);
+  through it (where the block weighs less, averaging finds the truth, as tests/test_graph.py
+  shows, also for a block of many weak pairs);
 - a loop without chords (each image matched only to the next) closed by a wrong pair:
   averaging spreads the loop's error over all its pairs, and they all go once their share
   exceeds the threshold;
@@ -704,8 +705,12 @@ def _average_rotations(
         reconstruction.add_image_with_trivial_frame(
             pycolmap.Image(name=str(node), camera_id=1, image_id=node + 1)
         )
-    # num_matches only orders the maximum spanning tree that starts the averaging (uniform
-    # reweighting, GLOMAP's default); an integer, so weights are scaled to 1..1000.
+    # num_matches orders the maximum spanning tree that starts the averaging, and it weighs
+    # each pair's residual in the L1 and IRLS rounds (pycolmap's INLIER_MATCH_COUNT; GLOMAP
+    # weighs all pairs alike). Alike, a doppelganger block of many weak pairs that close their
+    # own triangles outvotes the fewer, stronger true pairs it contradicts and turns the
+    # averaged world; weighed, a block of few pairs with far more inliers than the true ones
+    # can (docs/verification.md). An integer, so weights are scaled to 1..1000.
     tree_weights = np.maximum(1, np.round(1000 * graph.weights / graph.weights.max()))
     pose_graph = pycolmap.PoseGraph()
     for edge in edges.tolist():
@@ -716,6 +721,7 @@ def _average_rotations(
     estimator = pycolmap.RotationEstimatorOptions()
     estimator.random_seed = options.seed
     estimator.max_num_l1_iterations = options.l1_iterations
+    estimator.reweighting = pycolmap.RotationAveragingReweighting.INLIER_MATCH_COUNT
     # 0 turns pycolmap's own filter off: it would also drop every image outside the largest
     # component that remains, and the decision here needs the errors of all pairs.
     estimator.max_rotation_error_deg = 0.0
