@@ -154,7 +154,8 @@ def grid_coordinates(size: int, device: torch.device | None = None) -> torch.Ten
 
 
 def masked_fill_keys(scores: torch.Tensor, key_mask: torch.Tensor | None) -> torch.Tensor:
-    """Exclude padded keys from a softmax. scores [B, H, Q, N], key_mask [B, N] (True = real)."""
+    """Exclude padded keys from a softmax: scores [B, H, Q, N] (or an additive attention mask of
+    that shape), key_mask [B, N] (True = real)."""
     if key_mask is None:
         return scores
     # A finite minimum keeps rows without any real key finite (uniform, then zeroed values).
@@ -244,26 +245,21 @@ class PositionAwareAttention(nn.Module):
         q = self.split_heads(self.query(queries))
         k = self.split_heads(self.key(keys))
         v = self.split_heads(self.value(keys))
-        # The [B, H, Q, N] tensors dominate: scales go on the per-head scalars and on q, and
-        # the product with K is added to the position term inside one batched GEMM.
-        position = F.leaky_relu(
-            torch.addcmul(
-                self.beta[None, :, None, None],
-                (self.alpha / math.sqrt(self.num_heads * self.head_dim))[None, :, None, None],
-                correlation[:, None],
-            ),
-            negative_slope=0.2,
+        # The [B, H, Q, N] tensors dominate: the scale goes on the per-head scalars, and the
+        # position term is the additive mask of one fused attention kernel, which never stores
+        # the scores or their softmax whole.
+        scale = self.alpha / math.sqrt(self.num_heads * self.head_dim)
+        position = (
+            correlation[:, None] * scale[None, :, None, None] + self.beta[None, :, None, None]
         )
-        q = q * (1.0 / math.sqrt(self.head_dim))
-        scores = torch.baddbmm(
-            position.flatten(0, 1), q.flatten(0, 1), k.flatten(0, 1).transpose(-1, -2)
-        ).view(position.shape)
-        attention = torch.softmax(masked_fill_keys(scores, key_mask), dim=-1)
+        position = F.leaky_relu(position, negative_slope=0.2, inplace=True)
+        position = masked_fill_keys(position, key_mask)
         if value_weights is not None:  # soft filtering, eq. 7: diag(sigmoid(z)) V
             v = v * value_weights[:, None, :, None]
         if key_mask is not None:
             v = v * key_mask[:, None, :, None]
-        message = (attention @ v).transpose(1, 2).reshape(queries.shape)
+        message = F.scaled_dot_product_attention(q, k, v, attn_mask=position)
+        message = message.transpose(1, 2).reshape(queries.shape)
         message = self.merge(message)
         return queries + self.update(torch.cat([self.norm(queries), message], dim=-1))
 
