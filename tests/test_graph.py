@@ -100,6 +100,27 @@ def true_ring(rng: np.random.Generator, noise_deg: float):
     return graph, world_to_camera
 
 
+def add_block(
+    graph,
+    world_to_camera,
+    rng,
+    images: int,
+    gap: tuple[float, float],
+    turn_deg: float,
+    noise_deg: float,
+    inliers,
+) -> None:
+    """Doppelganger pairs: ring images 1..``images`` matched to those ``gap`` degrees of
+    azimuth further on as if the building were turned by ``turn_deg``; ``inliers()`` gives
+    each pair's count."""
+    turn = about_z(turn_deg)
+    for i in range(images):
+        for j in range(40):
+            if gap[0] <= (RING_AZIMUTHS[j] - RING_AZIMUTHS[i]) % 360 <= gap[1]:
+                fake = perturbed(world_to_camera[j] @ turn @ world_to_camera[i].T, noise_deg, rng)
+                graph.add(i + 1, j + 1, fake, "doppelganger", inliers())
+
+
 def ring_scene(seed: int, noise_deg: float = 1.0) -> LabelledGraph:
     """Images 1-40 on a circle around a building with four equal facades, all looking at it.
 
@@ -115,13 +136,9 @@ def ring_scene(seed: int, noise_deg: float = 1.0) -> LabelledGraph:
     """
     rng = np.random.default_rng(seed)
     graph, world_to_camera = true_ring(rng, noise_deg)
-    turn = about_z(90)
-    for i in range(5):
-        for j in range(40):
-            if 80 <= (RING_AZIMUTHS[j] - RING_AZIMUTHS[i]) % 360 <= 100:
-                fake = world_to_camera[j] @ turn @ world_to_camera[i].T
-                fake = perturbed(fake, noise_deg, rng)
-                graph.add(i + 1, j + 1, fake, "doppelganger", rng.integers(100, 400))
+    add_block(
+        graph, world_to_camera, rng, 5, (80, 100), 90, noise_deg, lambda: rng.integers(100, 400)
+    )
     while sum(label == "random" for label in graph.labels.values()) < 15:
         i, j = rng.choice(40, 2, replace=False)
         if azimuth_gap(i, j) > 40:
@@ -170,12 +187,7 @@ def test_a_block_of_many_weak_pairs_does_not_turn_the_world(block_images: int) -
     48 pairs) and cut 20 true pairs of the ring instead."""
     rng = np.random.default_rng(0)
     graph, world_to_camera = true_ring(rng, noise_deg=1.0)
-    for i in range(block_images):
-        for j in range(40):
-            if 170 <= (RING_AZIMUTHS[j] - RING_AZIMUTHS[i]) % 360 <= 190:
-                fake = world_to_camera[j] @ about_z(180) @ world_to_camera[i].T
-                fake = perturbed(fake, 1.0, rng)
-                graph.add(i + 1, j + 1, fake, "doppelganger", 30)
+    add_block(graph, world_to_camera, rng, block_images, (170, 190), 180, 1.0, lambda: 30)
     counts, _ = graph.outcome()
     total = Counter(graph.labels.values())
     assert total["doppelganger"] == 3 * block_images
