@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import pycolmap
-from scipy.special import bdtrc
 
 from .epipolar import as_points, sampson_error
 from .errors import GeometryError
@@ -293,11 +292,30 @@ def chance_log10_probability(
         return 2 * np.sqrt(2) * max_error_px * np.hypot(camera.width, camera.height) / area
 
     probability = min(max(band_probability(camera1), band_probability(camera2)), 1.0)
-    inliers = len(geometry.inlier_matches)
-    # bdtrc(k, n, p) = P(Binomial(n, p) > k); scipy.special, not scipy.stats, which takes
-    # 0.6 s to import, a third of verify's start-up.
-    with np.errstate(divide="ignore"):
-        return float(np.log10(bdtrc(inliers - 1, num_matches, probability)))
+    return binomial_tail_log10(len(geometry.inlier_matches), num_matches, probability)
+
+
+def binomial_tail_log10(successes: int, trials: int, probability: float) -> float:
+    """log10 P(Binomial(trials, probability) >= successes), summed in log space so that it
+    stays finite far below float's range (-inf only when ``successes`` > ``trials``).
+
+    Written out because scipy.special, which has it, takes 0.2 s to import: a tenth of
+    verify's start-up."""
+    if successes <= 0 or probability >= 1:
+        return 0.0
+    if successes > trials:
+        return -np.inf
+    log_factorials = np.concatenate(([0.0], np.cumsum(np.log(np.arange(1, trials + 1)))))
+    counts = np.arange(successes, trials + 1)
+    log_terms = (
+        log_factorials[trials]
+        - log_factorials[counts]
+        - log_factorials[trials - counts]
+        + counts * np.log(probability)
+        + (trials - counts) * np.log1p(-probability)
+    )
+    # min: rounding can lift a tail of almost 1 a hair above it.
+    return min(0.0, float(np.logaddexp.reduce(log_terms) / np.log(10)))
 
 
 def explained_by_chance(

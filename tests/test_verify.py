@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import signal
 import sqlite3
 from pathlib import Path
@@ -369,6 +370,33 @@ def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies()
     # 1000 random matches put about 30 inside an epipolar band: 30 is unremarkable.
     geometry.config = pycolmap.TwoViewGeometryConfiguration.PLANAR
     assert chance_log10_probability(geometry, 1000, camera, camera, 4.0) < -30
+
+
+@pytest.mark.parametrize(
+    ("successes", "trials", "probability"),
+    [(37, 200, 0.1), (1, 5, 0.5), (5, 5, 0.3), (120, 400, 0.02), (0, 10, 0.2)],
+)
+def test_binomial_tail_matches_the_exact_sum(successes, trials, probability):
+    from fractions import Fraction
+
+    from scnet_sfm.two_view import binomial_tail_log10
+
+    p = Fraction(probability)
+    exact = sum(
+        math.comb(trials, i) * p**i * (1 - p) ** (trials - i) for i in range(successes, trials + 1)
+    )
+    assert binomial_tail_log10(successes, trials, probability) == pytest.approx(
+        math.log10(exact), rel=1e-9, abs=1e-12
+    )
+
+
+def test_binomial_tail_stays_finite_far_below_float_range_and_is_zero_beyond_the_trials():
+    from scnet_sfm.two_view import binomial_tail_log10
+
+    # P(Binomial(8000, 1e-3) >= 3000) is about 10^-6706, far below float's 10^-308.
+    assert -6800 < binomial_tail_log10(3000, 8000, 1e-3) < -6600
+    assert binomial_tail_log10(11, 10, 0.5) == -math.inf
+    assert binomial_tail_log10(3, 10, 1.0) == 0.0
 
 
 def test_hybrid_finds_the_model_a_fixed_cut_buries_in_outliers_when_the_ranking_is_right():

@@ -72,8 +72,6 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from threadpoolctl import threadpool_limits
 
 from ..colmap import ColmapDatabase
@@ -663,6 +661,11 @@ def _averaged_relative_rotations(
         not in one averaged component), and (E,) whether the edge lies in a component whose
         averaging failed.
     """
+    # Imported here: scipy.sparse takes 0.07 s to import, which start-up would pay before the
+    # first pair although only this stage, after every pair, needs it.
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     adjacency = coo_matrix(
         (np.ones(int(kept.sum())), (graph.node1[kept], graph.node2[kept])),
         shape=(graph.num_nodes, graph.num_nodes),
