@@ -24,6 +24,12 @@ from .epipolar import as_points, sampson_error
 from .errors import GeometryError
 
 _CONFIG = pycolmap.TwoViewGeometryConfiguration
+_RANSAC_DEFAULTS = pycolmap.TwoViewGeometryOptions().ransac
+# pycolmap's RANSAC always runs this many trials; a lower max_num_trials is refused.
+MIN_RANSAC_TRIALS = _RANSAC_DEFAULTS.min_num_trials
+# pycolmap's RANSAC stops after this multiple of the trials that draw one clean sample at its
+# best model's inlier ratio with its confidence.
+RANSAC_TRIALS_MULTIPLIER = _RANSAC_DEFAULTS.dyn_num_trials_multiplier
 # What COLMAP's estimator returns when it found no usable model.
 _FAILED_CONFIGS = (_CONFIG.UNDEFINED, _CONFIG.DEGENERATE)
 # Configurations whose model is the homography H (no usable epipolar geometry).

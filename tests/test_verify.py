@@ -332,11 +332,12 @@ def test_chance_test_rejects_what_random_matches_explain_and_keeps_a_weak_true_p
         model="SIMPLE_PINHOLE", width=640, height=480, params=[600.0, 320.0, 240.0]
     )
     rng = np.random.default_rng(3)
-    # Unrelated images: 600 mutual-nearest-neighbour matches at random positions. RANSAC
-    # still finds an epipolar model with more than COLMAP's 15 inliers.
+    # Unrelated images: 600 mutual-nearest-neighbour matches at random positions. COLMAP's
+    # RANSAC on all of them (the path of a pair the network could not score) still finds an
+    # epipolar model with more than its 15 inliers.
     noise = rng.uniform(0, 1, (600, 4)) * [640, 480, 640, 480]
     item = pair_input(noise[:, :2], noise[:, 2:])
-    logits = np.zeros(600)  # an unsure network: every match reaches the estimator
+    logits = np.full(600, np.nan)
     off = VerifyOptions(max_chance_probability=1.0)
     assert decide(FixedCamera(camera), item, logits, off) is not None
     assert decide(FixedCamera(camera), item, logits, VerifyOptions()) is None
@@ -476,6 +477,31 @@ def test_a_lost_guided_estimate_falls_back_to_the_cut_geometry(monkeypatch):
     monkeypatch.setattr(decide_module, "model_geometry", lambda *args: lost)
     geometry = decide_module.estimate_pair(reader, item, logits, options)
     assert len(geometry.inlier_matches) > 130
+
+
+def test_the_guided_estimate_stops_where_pycolmap_would_on_the_model(monkeypatch):
+    import importlib
+
+    decide_module = importlib.import_module("scnet_sfm.verify.decide")
+    camera, item = _general_pair(np.random.default_rng(9), 140, 100)
+    reader, options = FixedCamera(camera), VerifyOptions()
+    matrix, inliers = guided(item, np.r_[np.full(140, 3.0), np.full(100, 1.0)], options)
+    trials = []
+    estimate = decide_module.estimate_geometry
+
+    def recording(*args):
+        trials.append(args[-1].max_num_trials)
+        return estimate(*args)
+
+    monkeypatch.setattr(decide_module, "estimate_geometry", recording)
+    geometry = decide_module.model_geometry(reader, item, matrix, inliers, options)
+    # Far fewer trials than the limit, and the geometry the limit gives: pycolmap holds the
+    # model long before either count.
+    assert trials[0] < options.geometry.max_num_trials / 10
+    reach = decide_module.MODEL_REACH * options.geometry.max_error_px
+    near = item.pair.matches[decide_module._sampson_below(matrix, item, reach)]
+    full = estimate(camera, item.keypoints1, camera, item.keypoints2, near, options.geometry)
+    assert np.array_equal(np.asarray(geometry.inlier_matches), np.asarray(full.inlier_matches))
 
 
 def guided(item, logits, options):

@@ -18,6 +18,8 @@ import pycolmap
 from ..epipolar import sampson_error
 from ..inputs import PairInput, PairReader
 from ..two_view import (
+    MIN_RANSAC_TRIALS,
+    RANSAC_TRIALS_MULTIPLIER,
     consistent_matches,
     estimate_geometry,
     explained_by_chance,
@@ -131,11 +133,23 @@ def model_geometry(
     COLMAP's for that one model. Where that is a homography, an epipolar model of the matrix's
     own inliers replaces it when it explains more raw matches: COLMAP calls a facade scene
     PLANAR and would keep only the facade's matches.
+
+    pycolmap's RANSAC stops where it would stop on holding a model with ``LOST_MODEL_SHARE``
+    of the matrix's inliers, the least that does not count as losing the model (its multiple
+    of the trials that draw one clean sample at that inlier ratio). Where it has not found one
+    by then, its samples keep missing it (most matches on one plane, where a 7-point sample
+    fixes no single F), and it would otherwise run on to its limit: 0.4 s of a weak pair's
+    0.6 s for a model no better (docs/performance.md).
     """
     usable = item.pair.matches[item.valid]
     inputs = estimation_inputs(reader, item)
     near = _sampson_below(matrix, item, MODEL_REACH * options.geometry.max_error_px)
-    candidates = [estimate_geometry(*inputs, usable[near], options.geometry)]
+    kept = math.ceil(LOST_MODEL_SHARE * inliers.sum())
+    to_find = _trials_to_find(kept, int(near.sum()), 1 - options.geometry.confidence)
+    stop = math.ceil(RANSAC_TRIALS_MULTIPLIER * to_find)
+    trials = max(MIN_RANSAC_TRIALS, min(options.geometry.max_num_trials, stop))
+    capped = replace(options.geometry, max_num_trials=trials)
+    candidates = [estimate_geometry(*inputs, usable[near], capped)]
     if is_homography(candidates[0]):
         candidates.append(estimate_geometry(*inputs, usable[inliers], options.geometry))
     verified = [g for g in candidates if is_verified(g, options.geometry)]
