@@ -3,6 +3,7 @@ calibration that makes rotations from guessed focal lengths fit to judge."""
 
 from __future__ import annotations
 
+import importlib
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -545,3 +546,14 @@ def test_re_verification_scores_translations_by_the_sampson_distance() -> None:
         skew = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
         expected = sampson_error(skew @ rotation, rays1[:, :2], rays2[:, :2])
         np.testing.assert_allclose(distances[:, column], expected, rtol=1e-9)
+
+
+def test_component_labels_partition_the_graph_as_its_connected_components():
+    graph = importlib.import_module("scnet_sfm.verify.graph")
+    # A path 5-3-0 given out of order, a triangle 1-4-6, an isolated 2 and a self-loop at 7.
+    node1 = np.array([3, 4, 0, 6, 1, 7])
+    node2 = np.array([5, 6, 3, 1, 4, 7])
+    labels = graph._component_labels(8, node1, node2)
+    components = {tuple(np.flatnonzero(labels == label)) for label in np.unique(labels)}
+    assert components == {(0, 3, 5), (1, 4, 6), (2,), (7,)}
+    assert sorted(np.unique(labels)) == [0, 1, 2, 3]

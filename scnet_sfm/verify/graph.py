@@ -650,6 +650,26 @@ def _bridges(graph: _Graph, mask: np.ndarray) -> np.ndarray:
     return bridge
 
 
+def _component_labels(num_nodes: int, node1: np.ndarray, node2: np.ndarray) -> np.ndarray:
+    """[num_nodes] connected-component labels 0..C-1 of the graph with edges (node1, node2).
+
+    Each node takes the smallest label among its neighbours' and then its label's label
+    (pointer jumping), until nothing changes: a handful of passes on a view graph. Not
+    scipy.sparse.csgraph, whose import (0.25 s) cost more than the whole stage on a small
+    database.
+    """
+    labels = np.arange(num_nodes)
+    while True:
+        smaller = np.minimum(labels[node1], labels[node2])
+        updated = labels.copy()
+        np.minimum.at(updated, node1, smaller)
+        np.minimum.at(updated, node2, smaller)
+        updated = updated[updated]
+        if np.array_equal(updated, labels):
+            return np.unique(labels, return_inverse=True)[1]
+        labels = updated
+
+
 def _averaged_relative_rotations(
     graph: _Graph, kept: np.ndarray, options: GraphOptions
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -661,16 +681,7 @@ def _averaged_relative_rotations(
         not in one averaged component), and (E,) whether the edge lies in a component whose
         averaging failed.
     """
-    # Imported here: scipy.sparse takes 0.07 s to import, which start-up would pay before the
-    # first pair although only this stage, after every pair, needs it.
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    adjacency = coo_matrix(
-        (np.ones(int(kept.sum())), (graph.node1[kept], graph.node2[kept])),
-        shape=(graph.num_nodes, graph.num_nodes),
-    )
-    _, labels = connected_components(adjacency, directed=False)
+    labels = _component_labels(graph.num_nodes, graph.node1[kept], graph.node2[kept])
     global_rotations = np.full((graph.num_nodes, 3, 3), np.nan)
     failed = np.zeros(graph.num_nodes, dtype=bool)
     edges_per_label = np.bincount(labels[graph.node1[kept]], minlength=labels.max() + 1)
