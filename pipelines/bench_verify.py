@@ -100,9 +100,10 @@ def run_method(method: str, database: Path, weights: str | None, device: str) ->
             VerifyRun(device=device, backup=False, progress=False),
         )
         pairs = report.pairs_verified + report.pairs_rejected
-    # Loading the weights is start-up (``measure`` adds it there), not throughput.
+    # Loading the weights is start-up (``main`` adds it there), not throughput.
     loading = 0.0 if method == "colmap" else report.network_seconds
     return {
+        "loading_seconds": loading,
         "decisive": None if method == "colmap" else report.pairs_decisive,
         "seconds": time.perf_counter() - start - loading,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -128,18 +129,11 @@ def graph_share(result: dict) -> str:
 def measure(method: str, source: Path, work: Path, weights: Path | None, device: str) -> dict:
     target = work / f"{method}-{source.name}"
     fresh_copy(source, target)
-    args = [
-        sys.executable,
-        __file__,
-        "--case",
-        json.dumps([method, str(target), weights and str(weights), device]),
-    ]
-    start = time.perf_counter()
+    # The launch time goes with the case: the subprocess counts its start-up from it.
+    case = [method, str(target), weights and str(weights), device, time.time()]
+    args = [sys.executable, __file__, "--case", json.dumps(case)]
     result = subprocess.run(args, capture_output=True, text=True, check=True)
-    measured = json.loads(result.stdout.strip().splitlines()[-1])
-    # What the timed run leaves out: interpreter start-up, imports and loading the weights.
-    measured["startup_seconds"] = time.perf_counter() - start - measured["seconds"]
-    return measured
+    return json.loads(result.stdout.strip().splitlines()[-1])
 
 
 def real_match_rows(
@@ -168,7 +162,7 @@ def real_match_rows(
         )
         lines.append(
             f"| {name} | {pairs} | {colmap_rate:.1f} |{rates} "
-            f"{100 * runs[0]['decisive'] / pairs:.0f} % | {runs[0]['startup_seconds']:.1f} | "
+            f"{100 * runs[0]['decisive'] / pairs:.0f} % | {runs[0]['startup_seconds']:.2f} | "
             f"{graph_share(runs[0])} |"
         )
         click.echo(lines[-1], err=True)
@@ -263,8 +257,13 @@ def main(
     case: str | None,
 ) -> None:
     if case:
-        method, database, weights, device = json.loads(case)
-        print(json.dumps(run_method(method, Path(database), weights, device)))
+        method, database, weights, device, launched = json.loads(case)
+        # Interpreter start and imports (this module's are verify's), up to this line.
+        imports = time.time() - launched
+        measured = run_method(method, Path(database), weights, device)
+        # What the timed run leaves out, up to verify's first pair: imports and the weights.
+        measured["startup_seconds"] = imports + measured.pop("loading_seconds")
+        print(json.dumps(measured))
         return
     out.mkdir(parents=True, exist_ok=True)
     source = make_database(out / f"raw-{pairs}.db", pairs)
