@@ -305,8 +305,8 @@ def binomial_tail_log10(successes: int, trials: int, probability: float) -> floa
     """log10 P(Binomial(trials, probability) >= successes), summed in log space so that it
     stays finite far below float's range (-inf only when ``successes`` > ``trials``).
 
-    Written out because scipy.special, which has it, takes 0.2 s to import: a tenth of
-    verify's start-up."""
+    Written out because importing scipy.special, which has it, cost verify's start-up far more
+    than the test itself takes (docs/performance.md)."""
     if successes <= 0 or probability >= 1:
         return 0.0
     if successes > trials:

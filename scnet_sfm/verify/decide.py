@@ -138,8 +138,8 @@ def model_geometry(
     of the matrix's inliers, the least that does not count as losing the model (its multiple
     of the trials that draw one clean sample at that inlier ratio). Where it has not found one
     by then, its samples keep missing it (most matches on one plane, where a 7-point sample
-    fixes no single F), and it would otherwise run on to its limit: 0.4 s of a weak pair's
-    0.6 s for a model no better (docs/performance.md).
+    fixes no single F), and it would otherwise run on to its limit, most of a weak pair's time,
+    for a model no better (docs/performance.md).
     """
     usable = item.pair.matches[item.valid]
     inputs = estimation_inputs(reader, item)

@@ -655,8 +655,8 @@ def _component_labels(num_nodes: int, node1: np.ndarray, node2: np.ndarray) -> n
 
     Each node takes the smallest label among its neighbours' and then its label's label
     (pointer jumping), until nothing changes: a handful of passes on a view graph. Not
-    scipy.sparse.csgraph, whose import (0.25 s) cost more than the whole stage on a small
-    database.
+    scipy.sparse.csgraph, whose import cost more than the whole stage on a small database
+    (docs/performance.md).
     """
     labels = np.arange(num_nodes)
     while True:
