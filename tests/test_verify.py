@@ -479,6 +479,27 @@ def test_a_lost_guided_estimate_falls_back_to_the_cut_geometry(monkeypatch):
     assert len(geometry.inlier_matches) > 130
 
 
+def test_an_estimate_that_explains_the_model_skips_the_fallback(monkeypatch):
+    import importlib
+
+    decide_module = importlib.import_module("scnet_sfm.verify.decide")
+    camera, item = _general_pair(np.random.default_rng(8), 140, 100)
+    logits = np.r_[np.full(140, 3.0), np.full(100, 1.0)]
+    reader, options = FixedCamera(camera), VerifyOptions()
+    # Few inliers of its own, but its model (the right one) explains as many raw matches as the
+    # guided model has inliers: the model is not lost, and pycolmap's RANSAC on the cut would
+    # cost time for nothing.
+    matrix, inliers = guided(item, logits, options)
+    estimate = decide_module.model_geometry(reader, item, matrix, inliers, options)
+    estimate.inlier_matches = np.asarray(estimate.inlier_matches)[:28]
+    assert decide_module.explained_matches(estimate, item, options).sum() >= inliers.sum()
+    monkeypatch.setattr(decide_module, "model_geometry", lambda *args: estimate)
+    tried = []
+    monkeypatch.setattr(decide_module, "cut_geometry", lambda *args: tried.append(args))
+    assert decide_module.estimate_pair(reader, item, logits, options) is estimate
+    assert not tried
+
+
 def test_the_guided_estimate_stops_where_pycolmap_would_on_the_model(monkeypatch):
     import importlib
 

@@ -36,9 +36,10 @@ from .options import VerifyOptions
 # and it leaves the outliers out, as the network's cut would (docs/performance.md measures it).
 MODEL_REACH = 2.0
 # Where pycolmap's estimate on the matches near a network-guided model keeps fewer than this
-# share of the model's inliers, the matches hardly fix a fundamental matrix (most of them on
-# one plane: many F explain them, and pycolmap's samples settle on a worse one), and its own
-# RANSAC on the network's cut is tried as well (docs/performance.md: indoor frames).
+# share of the model's inliers, and its model explains fewer raw matches than the guided model
+# has inliers, the matches hardly fix a fundamental matrix (most of them on one plane: many F
+# explain them, and pycolmap's samples settle on a worse one), and its own RANSAC on the
+# network's cut is tried as well (docs/performance.md: indoor frames).
 LOST_MODEL_SHARE = 0.8
 # A pair whose best fundamental matrix explains fewer than this share of COLMAP's 15 inliers
 # cannot be verified by any path; the share leaves room for OpenCV's and pycolmap's residuals
@@ -215,8 +216,9 @@ def estimate_pair(
     with exactly those inliers. hybrid: the network-guided fundamental matrix that explains
     more usable raw matches (:func:`guided_models`), estimated by pycolmap as the cascade's
     probe is (:func:`model_geometry`); where that estimate loses the model (fewer than
-    ``LOST_MODEL_SHARE`` of its inliers), also pycolmap's own RANSAC on the network's cut
-    (:func:`cut_geometry`), and the one that explains more raw matches is written.
+    ``LOST_MODEL_SHARE`` of its inliers, and fewer raw matches explained than it has inliers),
+    also pycolmap's own RANSAC on the network's cut (:func:`cut_geometry`), and the one that
+    explains more raw matches is written.
     """
     if options.mode == "threshold":
         keep = (logits > options.logit_threshold) & item.valid
@@ -232,11 +234,16 @@ def estimate_pair(
     if inliers.sum() < options.geometry.min_num_inliers:
         return None
     geometry = model_geometry(reader, item, matrix, inliers, options)
-    if geometry is None or len(geometry.inlier_matches) >= LOST_MODEL_SHARE * inliers.sum():
+    if geometry is None:
+        return None
+    explained = explained_matches(geometry, item, options).sum()
+    kept_model = len(geometry.inlier_matches) >= LOST_MODEL_SHARE * inliers.sum()
+    if kept_model or explained >= inliers.sum():
         return geometry
     fallback = cut_geometry(reader, item, logits, options)
-    candidates = [g for g in (geometry, fallback) if g is not None]
-    return max(candidates, key=lambda g: explained_matches(g, item, options).sum())
+    if fallback is None or explained_matches(fallback, item, options).sum() <= explained:
+        return geometry
+    return fallback
 
 
 def guided_models(
