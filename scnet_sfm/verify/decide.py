@@ -234,16 +234,22 @@ def estimate_pair(
     if inliers.sum() < options.geometry.min_num_inliers:
         return None
     geometry = model_geometry(reader, item, matrix, inliers, options)
-    if geometry is None:
-        return None
-    explained = explained_matches(geometry, item, options).sum()
-    kept_model = len(geometry.inlier_matches) >= LOST_MODEL_SHARE * inliers.sum()
-    if kept_model or explained >= inliers.sum():
+    if geometry is None or not _lost_model(geometry, item, inliers, options):
         return geometry
     fallback = cut_geometry(reader, item, logits, options)
-    if fallback is None or explained_matches(fallback, item, options).sum() <= explained:
-        return geometry
-    return fallback
+    candidates = [g for g in (geometry, fallback) if g is not None]
+    return max(candidates, key=lambda g: explained_matches(g, item, options).sum())
+
+
+def _lost_model(
+    geometry: pycolmap.TwoViewGeometry, item: PairInput, inliers: np.ndarray, options
+) -> bool:
+    """Whether pycolmap's estimate lost the guided model of ``inliers``: it keeps fewer than
+    ``LOST_MODEL_SHARE`` of them as its own, and its model explains fewer raw matches than
+    there are of them."""
+    if len(geometry.inlier_matches) >= LOST_MODEL_SHARE * inliers.sum():
+        return False
+    return explained_matches(geometry, item, options).sum() < inliers.sum()
 
 
 def guided_models(
