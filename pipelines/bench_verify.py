@@ -258,7 +258,8 @@ def main(
 ) -> None:
     if case:
         method, database, weights, device, launched = json.loads(case)
-        # Interpreter start and imports (this module's are verify's), up to this line.
+        # Interpreter start and imports, up to this line: verify's, and the few of this
+        # benchmark's own (click, the COLMAP baseline), which slightly overstate it.
         imports = time.time() - launched
         measured = run_method(method, Path(database), weights, device)
         # What the timed run leaves out, up to verify's first pair: imports and the weights.

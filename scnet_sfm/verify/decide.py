@@ -242,7 +242,10 @@ def estimate_pair(
 
 
 def _lost_model(
-    geometry: pycolmap.TwoViewGeometry, item: PairInput, inliers: np.ndarray, options
+    geometry: pycolmap.TwoViewGeometry,
+    item: PairInput,
+    inliers: np.ndarray,
+    options: VerifyOptions,
 ) -> bool:
     """Whether pycolmap's estimate lost the guided model of ``inliers``: it keeps fewer than
     ``LOST_MODEL_SHARE`` of them as its own, and its model explains fewer raw matches than
