@@ -132,6 +132,39 @@ def estimate_geometry(
     )
 
 
+def estimate_geometry_from_sample(
+    camera1: pycolmap.Camera,
+    points1: np.ndarray,
+    camera2: pycolmap.Camera,
+    points2: np.ndarray,
+    matches: np.ndarray,
+    options: GeometryOptions,
+    sample_size: int,
+) -> pycolmap.TwoViewGeometry:
+    """``estimate_geometry`` on a seeded uniform sample of at most ``sample_size`` matches,
+    with its inliers then counted over all ``matches`` by the model it found.
+
+    For a pair already known to hold one dominant model: pycolmap's LO-RANSAC refines its
+    model on every inlier each time a sample beats the best one, and on thousands of matches
+    that are nearly all inliers that is most of its time (docs/performance.md), while a sample
+    of a thousand or more fixes the same configuration and model. A geometry without a model
+    to count with (WATERMARK: a translation of the sample's inliers) is estimated on all.
+    """
+    matches = _as_matches(matches, len(points1), len(points2))
+    if len(matches) <= sample_size:
+        return estimate_geometry(camera1, points1, camera2, points2, matches, options)
+    seed = options.random_seed if options.random_seed >= 0 else None
+    sample = np.sort(np.random.default_rng(seed).choice(len(matches), sample_size, replace=False))
+    geometry = estimate_geometry(camera1, points1, camera2, points2, matches[sample], options)
+    if geometry.config in _FAILED_CONFIGS:
+        return geometry
+    if not is_homography(geometry) and geometry.F is None:
+        return estimate_geometry(camera1, points1, camera2, points2, matches, options)
+    explained = consistent_matches(geometry, points1, points2, matches, options.max_error_px)
+    geometry.inlier_matches = matches[explained]
+    return geometry
+
+
 def geometry_from_inliers(
     camera1: pycolmap.Camera,
     points1: np.ndarray,

@@ -3,6 +3,7 @@ gets the geometry the network's path would give it."""
 
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
@@ -31,6 +32,31 @@ def test_a_mostly_inlier_pair_is_decided_with_its_off_plane_inliers():
     assert (kinds[inliers] == "plane").sum() > 0.95 * 420
     assert (kinds[inliers] == "off").sum() > 0.95 * 180
     assert (kinds[inliers] == "outlier").sum() < 5
+
+
+def test_a_decisive_pair_is_estimated_from_a_sample_with_the_same_inliers(monkeypatch):
+    """pycolmap sees a sample of the matches near the probe's model, and the geometry written
+    holds the inliers of all of them, as the whole set would give."""
+    import scnet_sfm.two_view as two_view
+
+    decide_module = importlib.import_module("scnet_sfm.verify.decide")
+    camera, keypoints1, keypoints2, kinds = facade_pair()
+    item = pair_input(keypoints1, keypoints2)
+    whole = decide_without_network(FixedCamera(camera), item, VerifyOptions()).geometry
+    seen = []
+    estimate = two_view.estimate_geometry
+
+    def recording(camera1, points1, camera2, points2, matches, options):
+        seen.append(len(matches))
+        return estimate(camera1, points1, camera2, points2, matches, options)
+
+    monkeypatch.setattr(two_view, "estimate_geometry", recording)
+    monkeypatch.setattr(decide_module, "DECISIVE_SAMPLE_MATCHES", 200)
+    sampled = decide_without_network(FixedCamera(camera), item, VerifyOptions()).geometry
+    assert seen and max(seen) == 200
+    mine, theirs = ({tuple(row) for row in g.inlier_matches} for g in (sampled, whole))
+    assert len(mine ^ theirs) <= 0.01 * len(theirs)
+    assert (kinds[np.asarray(sampled.inlier_matches)[:, 0]] != "outlier").sum() > 0.95 * 600
 
 
 def test_a_pair_with_few_inliers_is_left_to_the_network():

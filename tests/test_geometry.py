@@ -12,6 +12,7 @@ from scnet_sfm.two_view import (
     GeometryError,
     GeometryOptions,
     estimate_geometry,
+    estimate_geometry_from_sample,
     geometry_from_inliers,
     has_known_focal,
     is_verified,
@@ -221,6 +222,59 @@ def test_geometry_from_inliers_writes_the_network_inliers(synthetic_scene):
 
         weak = geometry_from_inliers(*pair_inputs(db, pair_id), matches[is_true][:10])
         assert not is_verified(weak)  # fewer than min_num_inliers
+
+
+@pytest.mark.parametrize(
+    ("translation", "depth_range", "expected"),
+    [
+        ([1.0, 0.1, 0.05], (4.0, 8.0), CONFIG.UNCALIBRATED),
+        ([1.0, 0.1, 0.05], (6.0, 6.0), CONFIG.PLANAR),
+    ],
+)
+def test_a_sampled_estimate_counts_its_inliers_over_every_match(
+    monkeypatch, translation, depth_range, expected
+):
+    """The cascade's decisive pairs: pycolmap sees only the sample, and the geometry it finds
+    is the one of all the matches, with every inlier among them written."""
+    rng = np.random.default_rng(RNG_SEED)
+    camera = make_camera("SIMPLE_PINHOLE", [800.0, 320.0, 240.0], prior=False)
+    rotation = relative_pose(rng).rotation
+    count = 3000
+    points3D = random_rays(count, rng) * rng.uniform(*depth_range, (count, 1))
+    pixels1 = camera.img_from_cam(points3D) + rng.normal(0, 0.5, (count, 2))
+    pixels2 = camera.img_from_cam(points3D @ rotation.matrix().T + translation)
+    outliers = rng.random(count) < 0.1
+    pixels2[outliers] = rng.uniform(0, 480, (outliers.sum(), 2))
+    matches = np.stack([np.arange(count), np.arange(count)], axis=1)
+    seen = []
+    monkeypatch.setattr(pycolmap, "estimate_two_view_geometry", spy(seen))
+    options = GeometryOptions()
+    sampled = estimate_geometry_from_sample(
+        camera, pixels1, camera, pixels2, matches, options, sample_size=500
+    )
+    full = estimate_geometry(camera, pixels1, camera, pixels2, matches, options)
+    assert seen == [500, count]
+    assert sampled.config == full.config == expected
+    mine, theirs = ({tuple(row) for row in g.inlier_matches} for g in (sampled, full))
+    assert len(mine) > 2 * 500
+    assert len(mine ^ theirs) <= 0.01 * len(mine | theirs)
+    angle = sampled.cam2_from_cam1.rotation.angle_to(full.cam2_from_cam1.rotation)
+    assert np.degrees(angle) < 0.5
+    small = estimate_geometry_from_sample(
+        camera, pixels1, camera, pixels2, matches[:400], options, sample_size=500
+    )
+    assert seen[-1] == 400 and is_verified(small)  # fewer than the sample: all of them
+
+
+def spy(seen: list):
+    """pycolmap's estimator, recording how many matches each call was given."""
+    estimate = pycolmap.estimate_two_view_geometry
+
+    def recording(camera1, points1, camera2, points2, matches, options):
+        seen.append(len(matches))
+        return estimate(camera1, points1, camera2, points2, matches, options)
+
+    return recording
 
 
 def test_out_of_range_matches_are_refused_not_crashing():

@@ -20,8 +20,10 @@ from ..inputs import PairInput, PairReader
 from ..two_view import (
     MIN_RANSAC_TRIALS,
     RANSAC_TRIALS_MULTIPLIER,
+    GeometryOptions,
     consistent_matches,
     estimate_geometry,
+    estimate_geometry_from_sample,
     explained_by_chance,
     geometry_from_inliers,
     is_homography,
@@ -48,6 +50,12 @@ LOST_MODEL_SHARE = 0.8
 HOPELESS_SHARE = 0.8
 # Chance of missing a model of the minimum inlier count that a hopeless verdict accepts.
 HOPELESS_MISS_PROBABILITY = 1e-3
+# A pair the cascade decides (one model explains most of its matches) is estimated by pycolmap
+# from a sample of this many of the matches near that model, and its inliers counted over all:
+# on thousands of near-inliers pycolmap's local optimization costs 0.03-0.45 s a call by its
+# sample sequence, and the sample fixes the same model (docs/performance.md). Pairs the network
+# guides keep every match, where a sample cost accuracy.
+DECISIVE_SAMPLE_MATCHES = 1500
 # Matches of a minimal sample of the probe's fundamental matrix (7-point).
 _SAMPLE_SIZE = 7
 
@@ -104,7 +112,9 @@ def decide_without_network(
         return Decided(None)
     if inliers.sum() < max(options.decisive_inlier_ratio * len(usable), floor):
         return None
-    geometry = model_geometry(reader, item, matrix, inliers, options)
+    geometry = model_geometry(
+        reader, item, matrix, inliers, options, sample_size=DECISIVE_SAMPLE_MATCHES
+    )
     return Decided(geometry) if passes_chance_test(reader, item, geometry, options) else None
 
 
@@ -124,6 +134,8 @@ def model_geometry(
     matrix: np.ndarray,
     inliers: np.ndarray,
     options: VerifyOptions,
+    *,
+    sample_size: int | None = None,
 ) -> pycolmap.TwoViewGeometry | None:
     """The geometry of a pair whose fundamental ``matrix`` (``inliers`` over the usable
     matches) was found by OpenCV's USAC: the cascade's probe, or the network-guided model of
@@ -141,6 +153,9 @@ def model_geometry(
     by then, its samples keep missing it (most matches on one plane, where a 7-point sample
     fixes no single F), and it would otherwise run on to its limit, most of a weak pair's time,
     for a model no better (docs/performance.md).
+
+    With ``sample_size``, pycolmap estimates from at most that many of the matches and the
+    inliers are counted over all (:func:`scnet_sfm.two_view.estimate_geometry_from_sample`).
     """
     usable = item.pair.matches[item.valid]
     inputs = estimation_inputs(reader, item)
@@ -150,13 +165,22 @@ def model_geometry(
     stop = math.ceil(RANSAC_TRIALS_MULTIPLIER * to_find)
     trials = max(MIN_RANSAC_TRIALS, min(options.geometry.max_num_trials, stop))
     capped = replace(options.geometry, max_num_trials=trials)
-    candidates = [estimate_geometry(*inputs, usable[near], capped)]
+    candidates = [_estimate(inputs, usable[near], capped, sample_size)]
     if is_homography(candidates[0]):
-        candidates.append(estimate_geometry(*inputs, usable[inliers], options.geometry))
+        candidates.append(_estimate(inputs, usable[inliers], options.geometry, sample_size))
     verified = [g for g in candidates if is_verified(g, options.geometry)]
     if not verified:
         return None
     return max(verified, key=lambda g: explained_matches(g, item, options).sum())
+
+
+def _estimate(
+    inputs: tuple, matches: np.ndarray, options: GeometryOptions, sample_size: int | None
+) -> pycolmap.TwoViewGeometry:
+    """pycolmap's estimate on ``matches``, or on a sample of ``sample_size`` of them."""
+    if sample_size is None:
+        return estimate_geometry(*inputs, matches, options)
+    return estimate_geometry_from_sample(*inputs, matches, options, sample_size)
 
 
 def _sampson_below(matrix: np.ndarray, item: PairInput, max_error_px: float) -> np.ndarray:
