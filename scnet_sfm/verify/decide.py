@@ -52,9 +52,10 @@ HOPELESS_SHARE = 0.8
 HOPELESS_MISS_PROBABILITY = 1e-3
 # A pair the cascade decides (one model explains most of its matches) is estimated by pycolmap
 # from a sample of this many of the matches near that model, and its inliers counted over all:
-# on thousands of near-inliers pycolmap's local optimization costs 0.03-0.45 s a call by its
-# sample sequence, and the sample fixes the same model (docs/performance.md). Pairs the network
-# guides keep every match, where a sample cost accuracy.
+# on thousands of near-inliers pycolmap's local optimization, which refits on every inlier
+# whenever a sample improves the model, is most of its time, and the sample fixes the same
+# model (docs/performance.md). Pairs the network guides keep every match: there a sample cost
+# accuracy.
 DECISIVE_SAMPLE_MATCHES = 1500
 # Matches of a minimal sample of the probe's fundamental matrix (7-point).
 _SAMPLE_SIZE = 7
