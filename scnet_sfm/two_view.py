@@ -139,10 +139,11 @@ def estimate_geometry_from_sample(
     points2: np.ndarray,
     matches: np.ndarray,
     options: GeometryOptions,
-    sample_size: int,
+    sample_size: int | None,
 ) -> pycolmap.TwoViewGeometry:
-    """``estimate_geometry`` on a seeded uniform sample of at most ``sample_size`` matches,
-    with its inliers then counted over all ``matches`` by the model it found.
+    """``estimate_geometry`` on a seeded uniform sample of at most ``sample_size`` matches
+    (None: on all of them), with its inliers then counted over all ``matches`` by the model it
+    found.
 
     For a pair already known to hold one dominant model: pycolmap's LO-RANSAC refines its
     model on every inlier each time a sample beats the best one, and on thousands of matches
@@ -151,7 +152,7 @@ def estimate_geometry_from_sample(
     to count with (WATERMARK: a translation of the sample's inliers) is estimated on all.
     """
     matches = _as_matches(matches, len(points1), len(points2))
-    if len(matches) <= sample_size:
+    if sample_size is None or len(matches) <= sample_size:
         return estimate_geometry(camera1, points1, camera2, points2, matches, options)
     seed = options.random_seed if options.random_seed >= 0 else None
     sample = np.sort(np.random.default_rng(seed).choice(len(matches), sample_size, replace=False))

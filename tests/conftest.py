@@ -271,6 +271,18 @@ def facade_pair(seed: int = 0):
     return camera, keypoints1, keypoints2, kinds
 
 
+def counting_matches(seen: list):
+    """pycolmap's two-view estimator, recording how many matches each call was given (patch
+    ``pycolmap.estimate_two_view_geometry`` with it)."""
+    estimate = pycolmap.estimate_two_view_geometry
+
+    def recording(camera1, points1, camera2, points2, matches, options):
+        seen.append(len(matches))
+        return estimate(camera1, points1, camera2, points2, matches, options)
+
+    return recording
+
+
 class FixedCamera:
     """A PairReader stand-in whose every image has one camera."""
 

@@ -10,7 +10,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import FixedCamera, facade_pair, pair_input, written_inliers
+from conftest import FixedCamera, counting_matches, facade_pair, pair_input, written_inliers
 
 from scnet_sfm.cli import main
 from scnet_sfm.errors import ConfigError
@@ -37,20 +37,12 @@ def test_a_mostly_inlier_pair_is_decided_with_its_off_plane_inliers():
 def test_a_decisive_pair_is_estimated_from_a_sample_with_the_same_inliers(monkeypatch):
     """pycolmap sees a sample of the matches near the probe's model, and the geometry written
     holds the inliers of all of them, as the whole set would give."""
-    import scnet_sfm.two_view as two_view
-
     decide_module = importlib.import_module("scnet_sfm.verify.decide")
     camera, keypoints1, keypoints2, kinds = facade_pair()
     item = pair_input(keypoints1, keypoints2)
     whole = decide_without_network(FixedCamera(camera), item, VerifyOptions()).geometry
     seen = []
-    estimate = two_view.estimate_geometry
-
-    def recording(camera1, points1, camera2, points2, matches, options):
-        seen.append(len(matches))
-        return estimate(camera1, points1, camera2, points2, matches, options)
-
-    monkeypatch.setattr(two_view, "estimate_geometry", recording)
+    monkeypatch.setattr(pycolmap, "estimate_two_view_geometry", counting_matches(seen))
     monkeypatch.setattr(decide_module, "DECISIVE_SAMPLE_MATCHES", 200)
     sampled = decide_without_network(FixedCamera(camera), item, VerifyOptions()).geometry
     assert seen and max(seen) == 200

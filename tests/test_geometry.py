@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
+from conftest import counting_matches
 
 from scnet_sfm.colmap import ColmapDatabase
 from scnet_sfm.epipolar import symmetric_epipolar_distance
@@ -247,7 +248,7 @@ def test_a_sampled_estimate_counts_its_inliers_over_every_match(
     pixels2[outliers] = rng.uniform(0, 480, (outliers.sum(), 2))
     matches = np.stack([np.arange(count), np.arange(count)], axis=1)
     seen = []
-    monkeypatch.setattr(pycolmap, "estimate_two_view_geometry", spy(seen))
+    monkeypatch.setattr(pycolmap, "estimate_two_view_geometry", counting_matches(seen))
     options = GeometryOptions()
     sampled = estimate_geometry_from_sample(
         camera, pixels1, camera, pixels2, matches, options, sample_size=500
@@ -264,17 +265,6 @@ def test_a_sampled_estimate_counts_its_inliers_over_every_match(
         camera, pixels1, camera, pixels2, matches[:400], options, sample_size=500
     )
     assert seen[-1] == 400 and is_verified(small)  # fewer than the sample: all of them
-
-
-def spy(seen: list):
-    """pycolmap's estimator, recording how many matches each call was given."""
-    estimate = pycolmap.estimate_two_view_geometry
-
-    def recording(camera1, points1, camera2, points2, matches, options):
-        seen.append(len(matches))
-        return estimate(camera1, points1, camera2, points2, matches, options)
-
-    return recording
 
 
 def test_out_of_range_matches_are_refused_not_crashing():

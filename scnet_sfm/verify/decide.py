@@ -20,7 +20,6 @@ from ..inputs import PairInput, PairReader
 from ..two_view import (
     MIN_RANSAC_TRIALS,
     RANSAC_TRIALS_MULTIPLIER,
-    GeometryOptions,
     consistent_matches,
     estimate_geometry,
     estimate_geometry_from_sample,
@@ -166,22 +165,15 @@ def model_geometry(
     stop = math.ceil(RANSAC_TRIALS_MULTIPLIER * to_find)
     trials = max(MIN_RANSAC_TRIALS, min(options.geometry.max_num_trials, stop))
     capped = replace(options.geometry, max_num_trials=trials)
-    candidates = [_estimate(inputs, usable[near], capped, sample_size)]
+    candidates = [estimate_geometry_from_sample(*inputs, usable[near], capped, sample_size)]
     if is_homography(candidates[0]):
-        candidates.append(_estimate(inputs, usable[inliers], options.geometry, sample_size))
+        candidates.append(
+            estimate_geometry_from_sample(*inputs, usable[inliers], options.geometry, sample_size)
+        )
     verified = [g for g in candidates if is_verified(g, options.geometry)]
     if not verified:
         return None
     return max(verified, key=lambda g: explained_matches(g, item, options).sum())
-
-
-def _estimate(
-    inputs: tuple, matches: np.ndarray, options: GeometryOptions, sample_size: int | None
-) -> pycolmap.TwoViewGeometry:
-    """pycolmap's estimate on ``matches``, or on a sample of ``sample_size`` of them."""
-    if sample_size is None:
-        return estimate_geometry(*inputs, matches, options)
-    return estimate_geometry_from_sample(*inputs, matches, options, sample_size)
 
 
 def _sampson_below(matrix: np.ndarray, item: PairInput, max_error_px: float) -> np.ndarray:
