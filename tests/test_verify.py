@@ -504,17 +504,19 @@ def test_the_guided_estimate_stops_where_pycolmap_would_on_the_model(monkeypatch
     import importlib
 
     decide_module = importlib.import_module("scnet_sfm.verify.decide")
+    two_view = importlib.import_module("scnet_sfm.two_view")
     camera, item = _general_pair(np.random.default_rng(9), 140, 100)
     reader, options = FixedCamera(camera), VerifyOptions()
     matrix, inliers = guided(item, np.r_[np.full(140, 3.0), np.full(100, 1.0)], options)
     trials = []
-    estimate = decide_module.estimate_geometry
+    estimate = two_view.estimate_geometry
 
     def recording(*args):
         trials.append(args[-1].max_num_trials)
         return estimate(*args)
 
-    monkeypatch.setattr(decide_module, "estimate_geometry", recording)
+    # Every pycolmap estimate of model_geometry goes through two_view's estimate_geometry.
+    monkeypatch.setattr(two_view, "estimate_geometry", recording)
     geometry = decide_module.model_geometry(reader, item, matrix, inliers, options)
     # Far fewer trials than the limit, and the geometry the limit gives: pycolmap holds the
     # model long before either count.
