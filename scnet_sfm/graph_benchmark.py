@@ -306,6 +306,8 @@ class MethodResult:
         graph_rejected: pairs the graph stage rejected; None for methods without it.
         graph_reverified: pairs the graph stage rejected and then re-verified with the
             matches that agree with the graph (kept with a new geometry); None likewise.
+        graph_recovered: pairs pairwise verification rejected and the graph stage verified
+            with the matches that agree with the graph; None likewise.
         mappings: one per mapper.
         key: :func:`cache_key` of the settings it was made with.
     """
@@ -322,6 +324,7 @@ class MethodResult:
     mappings: tuple[MappingResult, ...]
     key: str = ""
     graph_reverified: int | None = None
+    graph_recovered: int | None = None
 
     def to_dict(self) -> dict:
         return ev.to_json(asdict(self))
@@ -584,6 +587,7 @@ def run_method(
         (),
         cache_key(options, method),
         None if report is None else getattr(report, "graph_reverified", 0),
+        None if report is None else getattr(report, "graph_recovered", 0),
     )
 
 
@@ -732,7 +736,7 @@ TABLE_COLUMNS = (
     "wrong / COLMAP's",
     "true kept / COLMAP's",
     "AUC@5",
-    "graph cut (re-verified)",
+    "graph cut (re-verified) + recovered",
     "graph s",
     "verify s",
     "incr. reg",
@@ -740,6 +744,11 @@ TABLE_COLUMNS = (
     "global reg",
     "global err med / max",
 )
+
+
+def _graph_changes(r: MethodResult) -> str:
+    """``cut (re-verified) + recovered``; results cached before recovery existed show none."""
+    return f"{r.graph_rejected} ({r.graph_reverified}) + {r.graph_recovered or 0}"
 
 
 def results_table(results: Sequence[MethodResult]) -> str:
@@ -757,7 +766,7 @@ def results_table(results: Sequence[MethodResult]) -> str:
             _share(r.counts.wrong, reference and reference.wrong),
             _share(r.counts.true_kept, reference and reference.true_kept),
             "-" if r.auc5 is None else f"{r.auc5:.1f}",
-            "-" if r.graph_rejected is None else f"{r.graph_rejected} ({r.graph_reverified})",
+            "-" if r.graph_rejected is None else _graph_changes(r),
             "-" if r.graph_seconds is None else f"{r.graph_seconds:.2f}",
             f"{r.verify_seconds:.1f}",
             _registered(incremental),

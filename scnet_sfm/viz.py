@@ -452,11 +452,13 @@ def _verify_view(rrb):
 
 _KEPT_COLOR = (40, 200, 80)
 _REJECTED_COLOR = (230, 40, 40)
+_RECOVERED_COLOR = (40, 120, 230)
 
 
 def log_view_graph(opened: Recording, decision, names: dict[int, str]) -> None:
     """The view-graph stage's decision: images as labelled nodes on a circle (in name order),
-    kept pairs as green edges and rejected pairs as red edges labelled with the reason."""
+    kept pairs as green edges, rejected pairs as red edges labelled with the reason, and the
+    pairs it recovered (pairwise verification had rejected them) as blue edges."""
     rr = _import_rerun()
     ids = sorted({i for v in decision.verdicts for i in _pair_images(v.pair_id)}, key=names.get)
     angles = 2 * math.pi * np.arange(len(ids)) / max(len(ids), 1)
@@ -467,13 +469,20 @@ def log_view_graph(opened: Recording, decision, names: dict[int, str]) -> None:
         rr.Points2D([position[i] for i in ids], labels=[names[i] for i in ids], radii=1.5),
         static=True,
     )
-    for kept, path, color in ((True, "kept", _KEPT_COLOR), (False, "rejected", _REJECTED_COLOR)):
-        verdicts = [v for v in decision.verdicts if v.kept == kept]
+    groups = {
+        "kept": [v for v in decision.verdicts if v.kept and v.reason != "recovered"],
+        "recovered": [v for v in decision.verdicts if v.reason == "recovered"],
+        "rejected": [v for v in decision.verdicts if not v.kept],
+    }
+    colors = {"kept": _KEPT_COLOR, "recovered": _RECOVERED_COLOR, "rejected": _REJECTED_COLOR}
+    for path, verdicts in groups.items():
         strips = [[position[i] for i in _pair_images(v.pair_id)] for v in verdicts]
-        labels = None if kept else [v.reason for v in verdicts]
+        labels = [v.reason for v in verdicts] if path == "rejected" else None
         stream.log(
             f"verify/graph/{path}",
-            rr.LineStrips2D(strips, colors=color, labels=labels, radii=0.4 if kept else 0.8),
+            rr.LineStrips2D(
+                strips, colors=colors[path], labels=labels, radii=0.8 if path == "rejected" else 0.4
+            ),
             static=True,
         )
     opened.add_view(

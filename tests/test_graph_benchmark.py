@@ -114,6 +114,7 @@ def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
             graph_seconds=0.5,
             graph_rejected=18,
             graph_reverified=1,
+            graph_recovered=2,
         ),
         result("colmap", gb.PairCounts(10, 0, 10), matching="mnn"),
     ]
@@ -123,7 +124,7 @@ def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
     columns = dict(zip(gb.TABLE_COLUMNS, graph, strict=True))
     assert columns["wrong / COLMAP's"] == "2 / 20 (10 %)"
     assert columns["true kept / COLMAP's"] == "10 / 10 (100 %)"
-    assert columns["graph cut (re-verified)"] == "18 (1)"
+    assert columns["graph cut (re-verified) + recovered"] == "18 (1) + 2"
     assert columns["incr. reg"] == "8/8"
     assert columns["incr. err med / max"] == "0.01 / 0.05"
     assert columns["global reg"] == "failed"
@@ -235,7 +236,7 @@ def test_one_scene_end_to_end(small_run) -> None:
             assert mapping.centre_error_median <= mapping.centre_error_max
     assert colmap_row.graph_rejected is None and colmap_row.graph_seconds is None
     assert graph_row.graph_rejected is not None and graph_row.graph_seconds >= 0
-    assert graph_row.graph_reverified is not None
+    assert graph_row.graph_reverified is not None and graph_row.graph_recovered is not None
     assert gb.graph_sources(results) == [gb.GRAPH_SOURCE]  # only the graph method has one
     assert graph_row.counts.verified <= scores.pairs
     saved = json.loads((options.work / "results.json").read_text())

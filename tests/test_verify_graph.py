@@ -17,7 +17,7 @@ from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase, load_journal
 from scnet_sfm.two_view import GeometryOptions
 from scnet_sfm.verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
-from scnet_sfm.verify.graph import AGREEING, GraphOptions
+from scnet_sfm.verify.graph import AGREEING, RECOVERED, GraphOptions
 
 # synthesize_dataset aims every camera at one point, which leaves focal lengths unobservable
 # from F (see docs/verification.md): judge the stored rotations as they are.
@@ -126,6 +126,63 @@ def test_a_rejected_pair_whose_matches_agree_with_the_graph_is_re_verified(verif
     assert load_journal(path)[wrong].num_inliers == len(recovered.inlier_matches)
 
 
+def bury_in_random_matches(path, pair_id: int, keep_true: bool) -> np.ndarray:
+    """Reject a verified pair as pairwise verification would, its raw matches replaced with
+    twelve random ones per true inlier (about 8 % true), or with random ones alone; returns
+    the true inliers."""
+    image_ids = pycolmap.pair_id_to_image_pair(pair_id)
+    with ColmapDatabase(path) as db:
+        true = db.geometry(*image_ids).inlier_matches
+        sizes = [len(db.keypoints(image_id)) for image_id in image_ids]
+        db.write_geometries([(*image_ids, None)])
+    rng = np.random.default_rng(0)
+    noise = np.stack([rng.integers(0, size, 12 * len(true)) for size in sizes], axis=1)
+    matches = np.concatenate([true, noise]) if keep_true else noise
+    raw = pycolmap.Database.open(str(path))
+    raw.delete_matches(*image_ids)
+    raw.write_matches(*image_ids, matches.astype(np.uint32))
+    raw.close()
+    return true
+
+
+def test_a_pair_pairwise_verification_rejected_is_recovered_where_the_graph_explains_it(
+    verified, tmp_path
+):
+    path = verified.database_path
+    pair_id = wrong_pair(verified)
+    image_ids = pycolmap.pair_id_to_image_pair(pair_id)
+    with ColmapDatabase(path) as db:
+        true_rotation = db.geometry(*image_ids).cam2_from_cam1.rotation.matrix()
+    true = bury_in_random_matches(path, pair_id, keep_true=True)
+    decisions = []
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET, decisions.append)
+    assert (report.graph_rejected, report.graph_recovered) == (0, 1)
+    assert "recovered 1 that pairwise verification rejected" in report.summary()
+    (verdict,) = [v for v in decisions[0].verdicts if v.reason == RECOVERED]
+    assert verdict.pair_id == pair_id and verdict.kept
+    with ColmapDatabase(path) as db:
+        recovered = db.geometry(*image_ids)
+    error = Rotation.from_matrix(recovered.cam2_from_cam1.rotation.matrix() @ true_rotation.T)
+    assert np.degrees(error.magnitude()) < 1.0
+    truth = {tuple(match) for match in true}
+    inliers = [tuple(match) for match in recovered.inlier_matches]
+    found = sum(match in truth for match in inliers)
+    assert found >= 0.9 * len(true)
+    # The random matches among them lie near their epipolar lines by chance.
+    assert len(inliers) - found <= 0.05 * 12 * len(true)
+    assert load_journal(path)[pair_id].num_inliers == len(inliers)
+
+
+def test_a_rejected_pair_of_random_matches_is_not_recovered(verified):
+    path = verified.database_path
+    pair_id = wrong_pair(verified)
+    bury_in_random_matches(path, pair_id, keep_true=False)
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET)
+    assert report.graph_recovered == 0
+    with ColmapDatabase(path) as db:
+        assert pair_id not in db.verified_pair_ids()
+
+
 def test_a_consistent_graph_loses_nothing_and_verify_resumes_with_the_stage(verified, tiny_weights):
     path = verified.database_path
     with ColmapDatabase(path) as db:
@@ -181,6 +238,8 @@ def test_view_graph_recording(verified, tmp_path):
     )
     with ColmapDatabase(verified.database_path) as db:
         names = {image_id: image.name for image_id, image in db.images().items()}
+        buried = sorted(db.verified_pair_ids())[2]
+    bury_in_random_matches(verified.database_path, buried, keep_true=True)
     with viz.recording(rrd) as opened:
         verify_view_graph(
             verified.database_path,
@@ -193,6 +252,7 @@ def test_view_graph_recording(verified, tmp_path):
     assert "LineStrips2D:strips" in found["/verify/graph/kept"]
     assert len(rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:strips")[0]) == 1
     assert rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:labels")[0] == ["rotation"]
+    assert len(rrd_rows(rrd, "/verify/graph/recovered", "LineStrips2D:strips")[0]) == 1
 
 
 def test_the_stage_judges_colmaps_own_verification_which_stores_no_poses(make_scene):

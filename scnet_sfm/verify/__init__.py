@@ -70,8 +70,10 @@ from .graph import (
     GraphOptions,
     keep_agreeing_pairs,
     read_view_graph,
+    recover_unverified,
     reject_inconsistent_pairs,
     reverify_rejected,
+    with_recovered,
 )
 from .options import MODES, VerifyOptions, VerifyRun
 from .predict import load_model, one_cpu_thread, predict_logits, score_pair
@@ -125,6 +127,7 @@ class VerifyReport:
     graph_pairs: int = 0
     graph_rejected: int = 0
     graph_reverified: int = 0
+    graph_recovered: int = 0
     graph_seconds: float = 0.0
     # Choosing the device and loading the weights: start-up, which a throughput leaves out.
     network_seconds: float = 0.0
@@ -160,8 +163,9 @@ class VerifyReport:
             )
             + (
                 f"; the view graph rejected {self.graph_rejected} of "
-                f"{counted(self.graph_pairs, 'verified pair')} and re-verified "
-                f"{self.graph_reverified} ({self.graph_seconds:.1f} s)"
+                f"{counted(self.graph_pairs, 'verified pair')}, re-verified "
+                f"{self.graph_reverified} and recovered {self.graph_recovered} that pairwise "
+                f"verification rejected ({self.graph_seconds:.1f} s)"
                 if self.graph_pairs
                 else ""
             )
@@ -552,9 +556,11 @@ def check_view_graph(
 ) -> GraphDecision:
     """Reject the verified pairs the view graph contradicts, one journaled batch at a time; a
     rejected or loose pair whose matches hold a minority that agrees with the graph gets that
-    geometry instead (:func:`scnet_sfm.verify.graph.reverify_rejected`), and a rejected pair
+    geometry instead (:func:`scnet_sfm.verify.graph.reverify_rejected`), a rejected pair
     whose own inliers fit the graph keeps its geometry
-    (:func:`scnet_sfm.verify.graph.keep_agreeing_pairs`)."""
+    (:func:`scnet_sfm.verify.graph.keep_agreeing_pairs`), and a pair that pairwise
+    verification rejected gets the geometry of its matches that agree with the graph, where
+    they pass the pairwise tests (:func:`scnet_sfm.verify.graph.recover_unverified`)."""
     start = time.perf_counter()
     # One thread for NumPy's BLAS and OpenMP here: the stage's products are small, and on a
     # busy machine idle pool threads spinning for work made them several times slower
@@ -568,10 +574,20 @@ def check_view_graph(
         decision = keep_agreeing_pairs(
             db, graph, decision, options.geometry, options.graph.min_agreeing_share, recovered
         )
+        added = recover_unverified(
+            db,
+            graph,
+            decision,
+            unverified_pair_ids(db, options.geometry.min_num_inliers),
+            options.geometry,
+            options.max_chance_probability,
+        )
+        decision = with_recovered(decision, sorted(added))
+    changed = {**recovered, **added}
     items = [
-        (*pycolmap.pair_id_to_image_pair(v.pair_id), recovered.get(v.pair_id))
+        (*pycolmap.pair_id_to_image_pair(v.pair_id), changed.get(v.pair_id))
         for v in decision.verdicts
-        if not v.kept or v.pair_id in recovered
+        if not v.kept or v.pair_id in changed
     ]
     for chunk in batches(items, batch_size):
         write_journaled(db, chunk)
@@ -579,10 +595,18 @@ def check_view_graph(
     report.graph_pairs = len(graph.pairs)
     report.graph_rejected = len(decision.rejected_pair_ids - recovered.keys())
     report.graph_reverified = len(recovered)
+    report.graph_recovered = len(added)
     report.graph_seconds = time.perf_counter() - start
     if on_graph is not None:
         on_graph(decision)
     return decision
+
+
+def unverified_pair_ids(db: ColmapDatabase, min_matches: int) -> list[int]:
+    """Pairs with at least ``min_matches`` raw matches and no verified geometry, ascending."""
+    verified = db.verified_pair_ids()
+    counts = db.num_matches()
+    return sorted(p for p, n in counts.items() if n >= min_matches and p not in verified)
 
 
 def verify_view_graph(

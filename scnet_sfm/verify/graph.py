@@ -48,6 +48,10 @@ functions, used in this order:
   A pair on no cycle of the kept pairs (a bridge) cannot disagree with any rotations and is
   kept, unless its belief is below one half: then nothing is left that could confirm it.
 
+  Last, :func:`recover_unverified` gives a geometry to pairs that pairwise verification
+  rejected and whose raw matches hold a set that agrees with the rotation the averaged
+  rotations predict (a wide baseline with a few percent of true matches).
+
 What rotations cannot see or settle:
 - a repeated structure seen under the same rotation (a facade shifted by one window bay):
   that needs translations or tracks;
@@ -67,7 +71,7 @@ import copy
 import tempfile
 from collections import Counter
 from collections.abc import Collection, Iterable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +88,7 @@ BRIDGE = "bridge"  # kept: on no cycle of kept pairs, so no rotation can contrad
 UNJUDGED = "unjudged"  # kept: rotation averaging failed on its component
 LOOSE = "loose"  # kept: its triangles confirm it, but it is off the averaged rotations
 AGREEING = "agreeing"  # kept: its rotation is off, but its inliers fit the averaged rotations
+RECOVERED = "recovered"  # added: pairwise verification rejected it, its graph-guided model passes
 ROTATION = "rotation"  # rejected: disagrees with the averaged rotations
 UNSUPPORTED = "unsupported"  # rejected: its triangles contradict it, no kept cycle confirms it
 
@@ -254,13 +259,15 @@ class GraphVerdict:
     Attributes:
         pair_id: the pair.
         kept: whether it stays verified.
-        reason: ``consistent``, ``bridge`` or ``unjudged`` (kept); ``rotation`` or
-            ``unsupported`` (rejected); see the module docstring.
+        reason: ``consistent``, ``bridge``, ``unjudged``, ``loose`` or ``agreeing`` (kept);
+            ``rotation`` or ``unsupported`` (rejected); ``recovered`` (a pair pairwise
+            verification rejected, added: :func:`recover_unverified`); see the module
+            docstring.
         num_triangles: triangles it is in.
         belief: probability that it is right given its triangles (``prior_right`` without
-            any).
+            any; NaN for a recovered pair, which was not in the graph).
         rotation_error_deg: angle between its rotation and the averaged global rotations; NaN
-            when no averaging covered both images.
+            when no averaging covered both images, and for a recovered pair.
         averaged_rotation: (3, 3) cam2_from_cam1 that the averaged global rotations predict,
             None where ``rotation_error_deg`` is NaN. A rejected pair's matches that agree
             with it are the true minority a doppelganger model may have outvoted.
@@ -277,11 +284,27 @@ class GraphVerdict:
 
 @dataclass(frozen=True)
 class GraphDecision:
-    """The stage's verdicts, one per input pair in input order, and the rotation error up to
-    which a pair agreed with the averaged rotations."""
+    """The stage's verdicts, one per input pair in input order, the rotation error up to
+    which a pair agreed with the averaged rotations, and the averaged rotations themselves.
+
+    Attributes:
+        verdicts: one per pair, then one per recovered pair (:func:`with_recovered`).
+        max_rotation_error_deg: the agreement threshold of the final round.
+        placed: by image id, (component, (3, 3) cam_from_world rotation) of each image that
+            the final averaging placed; rotations of different components are unrelated.
+    """
 
     verdicts: tuple[GraphVerdict, ...]
     max_rotation_error_deg: float = GraphOptions.max_rotation_error_deg
+    placed: Mapping[int, tuple[int, np.ndarray]] = field(default_factory=dict)
+
+    def predicted_rotation(self, image_id1: int, image_id2: int) -> np.ndarray | None:
+        """(3, 3) cam2_from_cam1 that the averaged rotations predict for any two images, None
+        unless one averaging placed both."""
+        first, second = self.placed.get(image_id1), self.placed.get(image_id2)
+        if first is None or second is None or first[0] != second[0]:
+            return None
+        return second[1] @ first[1].T
 
     @property
     def rejected_pair_ids(self) -> frozenset[int]:
@@ -374,7 +397,11 @@ def reject_inconsistent_pairs(
         )
         for e, pair in enumerate(pairs)
     )
-    return GraphDecision(verdicts, result.threshold)
+    placed = {
+        int(graph.image_ids[node]): (int(result.components[node]), result.world[node])
+        for node in np.flatnonzero(np.isfinite(result.world).all(axis=(1, 2)))
+    }
+    return GraphDecision(verdicts, result.threshold, placed)
 
 
 def _decide(graph: _Graph, belief: np.ndarray, options: GraphOptions) -> _Filtered:
@@ -399,14 +426,17 @@ def _decide(graph: _Graph, belief: np.ndarray, options: GraphOptions) -> _Filter
 class _Filtered:
     """Per edge: kept (E,), the rotation the averaged global rotations predict (E, 3, 3) and
     its angle to the edge's own (E,), both NaN where no averaging covered both nodes, and
-    whether averaging failed on the edge's component (E,); and the error up to which an edge
-    agreed."""
+    whether averaging failed on the edge's component (E,); the error up to which an edge
+    agreed; per node, the averaged cam_from_world rotations (N, 3, 3), NaN where none, and
+    the component of the kept edges it is in (N,)."""
 
     kept: np.ndarray
     averaged: np.ndarray
     errors: np.ndarray
     unjudged: np.ndarray
     threshold: float
+    world: np.ndarray
+    components: np.ndarray
 
 
 def _filter_by_averaging(
@@ -433,7 +463,7 @@ def _filter_by_averaging(
     doubted = belief < 0.5
     confirmed = belief >= options.confirmed_belief
     for _ in range(options.max_iterations):
-        averaged, unjudged = _averaged_relative_rotations(graph, kept, options)
+        averaged, unjudged, world, components = _averaged_relative_rotations(graph, kept, options)
         with np.errstate(invalid="ignore"):
             errors = _angles_deg(np.swapaxes(graph.rotations, 1, 2) @ averaged)
         threshold = _rotation_threshold(errors[kept], options) if fixed is None else fixed
@@ -449,7 +479,7 @@ def _filter_by_averaging(
         if np.array_equal(updated, kept):
             break
         kept = updated
-    return _Filtered(kept, averaged, errors, unjudged, threshold)
+    return _Filtered(kept, averaged, errors, unjudged, threshold, world, components)
 
 
 def _rotation_threshold(kept_errors: np.ndarray, options: GraphOptions) -> float:
@@ -672,14 +702,15 @@ def _component_labels(num_nodes: int, node1: np.ndarray, node2: np.ndarray) -> n
 
 def _averaged_relative_rotations(
     graph: _Graph, kept: np.ndarray, options: GraphOptions
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Average rotations over each component of ``kept`` that has a cycle and predict every
     edge's relative rotation from them.
 
     Returns:
         (E, 3, 3) cam2_from_cam1 from the averaged rotations (NaN where the edge's nodes are
-        not in one averaged component), and (E,) whether the edge lies in a component whose
-        averaging failed.
+        not in one averaged component), (E,) whether the edge lies in a component whose
+        averaging failed, the (N, 3, 3) cam_from_world rotations (NaN where none) and the
+        (N,) component of each node.
     """
     labels = _component_labels(graph.num_nodes, graph.node1[kept], graph.node2[kept])
     global_rotations = np.full((graph.num_nodes, 3, 3), np.nan)
@@ -697,7 +728,7 @@ def _averaged_relative_rotations(
     first, second = global_rotations[graph.node1], global_rotations[graph.node2]
     same = labels[graph.node1] == labels[graph.node2]
     averaged = np.where(same[:, None, None], second @ np.swapaxes(first, 1, 2), np.nan)
-    return averaged, same & failed[graph.node1]
+    return averaged, same & failed[graph.node1], global_rotations, labels
 
 
 def _average_rotations(
@@ -1025,11 +1056,10 @@ def reverify_rejected(
     pairs (kept, off the averaged rotations) whose matches give one closer to the graph.
 
     A pair the graph rejects may still overlap: its pairwise model (a doppelganger's, or a
-    wrong model of a wide baseline) just outvoted the true one. For each rejected pair the
-    averaged rotations predict a relative rotation; the raw matches that agree with it for
-    some translation (a two-point search, in the calibrated cameras) are estimated once more
-    by pycolmap, as COLMAP would, and the result is kept when it passes the pairwise tests
-    (inlier floor, chance test) and its own rotation agrees with the graph's.
+    wrong model of a wide baseline) just outvoted the true one. Each is estimated again from
+    the matches that agree with the rotation the graph predicts for it
+    (:func:`_graph_guided_geometry`); a loose pair's new pose must also be closer to the graph
+    than its own.
 
     Returns:
         The new geometry by pair id, for the pairs that have one.
@@ -1039,45 +1069,124 @@ def reverify_rejected(
         revisable = not verdict.kept or verdict.reason == LOOSE
         if not revisable or verdict.averaged_rotation is None:
             continue
-        candidate = _minority_geometry(database, graph, verdict, geometry)
-        if candidate is None:
-            continue
-        image_id1, image_id2 = pycolmap.pair_id_to_image_pair(verdict.pair_id)
-        cameras = _cameras_of(database, graph.cameras, image_id1, image_id2)
-        num_matches = len(_raw_matches(database, verdict.pair_id))
-        chance = explained_by_chance(
-            candidate, num_matches, *cameras, geometry.max_error_px, max_chance_probability
+        bound = min(decision.max_rotation_error_deg, verdict.rotation_error_deg)
+        candidate = _graph_guided_geometry(
+            database,
+            graph,
+            verdict.pair_id,
+            verdict.averaged_rotation,
+            bound,
+            geometry,
+            max_chance_probability,
         )
-        rotation = _calibrated_rotation(database, graph.cameras, image_id1, image_id2, candidate)
-        if chance or rotation is None:
-            continue
-        error = _angles_deg((rotation.T @ verdict.averaged_rotation)[None])[0]
-        if error <= min(decision.max_rotation_error_deg, verdict.rotation_error_deg):
+        if candidate is not None:
             found[verdict.pair_id] = candidate
     return found
 
 
-def _minority_geometry(
-    database: ColmapDatabase, graph: ViewGraph, verdict: GraphVerdict, geometry: GeometryOptions
+def recover_unverified(
+    database: ColmapDatabase,
+    graph: ViewGraph,
+    decision: GraphDecision,
+    pair_ids: Iterable[int],
+    geometry: GeometryOptions,
+    max_chance_probability: float,
+) -> dict[int, pycolmap.TwoViewGeometry]:
+    """Geometries for pairs that pairwise verification rejected and that the graph explains.
+
+    A wide baseline with a few percent of true matches among thousands fails the pairwise
+    test: its RANSAC finds the outliers' model, or none (Strecha fountain-P11's 0-10 and 1-10
+    with mutual nearest neighbours). Where the averaged rotations place both of its images,
+    the rotation between them is known, and the raw matches that agree with it for one
+    translation are mostly the true ones; pycolmap estimates them as for a rejected pair
+    (:func:`_graph_guided_geometry`).
+
+    Args:
+        pair_ids: the pairs to try, e.g. those pairwise verification decided without a
+            verified geometry; pairs that one averaging did not place are skipped.
+
+    Returns:
+        The new geometry by pair id, for the pairs that have one.
+    """
+    found = {}
+    for pair_id in pair_ids:
+        predicted = decision.predicted_rotation(*pycolmap.pair_id_to_image_pair(pair_id))
+        if predicted is None:
+            continue
+        candidate = _graph_guided_geometry(
+            database,
+            graph,
+            pair_id,
+            predicted,
+            decision.max_rotation_error_deg,
+            geometry,
+            max_chance_probability,
+        )
+        if candidate is not None:
+            found[pair_id] = candidate
+    return found
+
+
+def with_recovered(decision: GraphDecision, pair_ids: Iterable[int]) -> GraphDecision:
+    """The decision with a ``recovered`` verdict appended for each of ``pair_ids``
+    (:func:`recover_unverified`'s), so that a summary or a view of the graph shows them."""
+    added = tuple(
+        GraphVerdict(
+            pair_id,
+            True,
+            RECOVERED,
+            0,
+            float("nan"),
+            float("nan"),
+            decision.predicted_rotation(*pycolmap.pair_id_to_image_pair(pair_id)),
+        )
+        for pair_id in pair_ids
+    )
+    return replace(decision, verdicts=decision.verdicts + added)
+
+
+def _graph_guided_geometry(
+    database: ColmapDatabase,
+    graph: ViewGraph,
+    pair_id: int,
+    predicted: np.ndarray,
+    max_error_deg: float,
+    geometry: GeometryOptions,
+    max_chance_probability: float,
 ) -> pycolmap.TwoViewGeometry | None:
-    """pycolmap's geometry of the raw matches that agree with the graph's rotation, or None."""
-    image_id1, image_id2 = pycolmap.pair_id_to_image_pair(verdict.pair_id)
-    matches = _raw_matches(database, verdict.pair_id)
-    rays1, rays2, threshold = _matched_rays(database, graph, verdict.pair_id, matches, geometry)
-    agree = _agreeing_with_rotation(rays1, rays2, verdict.averaged_rotation, threshold)
+    """pycolmap's geometry of the raw matches that agree with the ``predicted``
+    cam2_from_cam1 rotation for some translation (a two-point search, in the graph's
+    cameras), when it passes the pairwise tests (inlier floor, chance test) and its own
+    rotation is within ``max_error_deg`` of the predicted one; else None."""
+    image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+    matches = _raw_matches(database, pair_id)
+    rays1, rays2, threshold = _matched_rays(database, graph, pair_id, matches, geometry)
+    agree = _agreeing_with_rotation(rays1, rays2, predicted, threshold)
     if agree.sum() < geometry.min_num_inliers:
         return None
     database_cameras = database.cameras()
     images = database.images()
-    result = estimate_geometry(
-        database_cameras[images[image_id1].camera_id],
+    camera1 = database_cameras[images[image_id1].camera_id]
+    camera2 = database_cameras[images[image_id2].camera_id]
+    candidate = estimate_geometry(
+        camera1,
         database.keypoints(image_id1),
-        database_cameras[images[image_id2].camera_id],
+        camera2,
         database.keypoints(image_id2),
         matches[agree],
         geometry,
     )
-    return result if is_verified(result, geometry) else None
+    if not is_verified(candidate, geometry):
+        return None
+    cameras = _cameras_of(database, graph.cameras, image_id1, image_id2)
+    chance = explained_by_chance(
+        candidate, len(matches), *cameras, geometry.max_error_px, max_chance_probability
+    )
+    rotation = _calibrated_rotation(database, graph.cameras, image_id1, image_id2, candidate)
+    if chance or rotation is None:
+        return None
+    error = _angles_deg((rotation.T @ predicted)[None])[0]
+    return candidate if error <= max_error_deg else None
 
 
 def _matched_rays(
