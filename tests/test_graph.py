@@ -28,8 +28,8 @@ from scnet_sfm.verify.graph import (
     GraphOptions,
     GraphPair,
     GraphVerdict,
-    _sampson,
     _sampson_forms,
+    _within,
     keep_agreeing_pairs,
     read_view_graph,
     reject_inconsistent_pairs,
@@ -280,6 +280,22 @@ def test_a_single_pair_between_landmarks_is_a_bridge_and_kept() -> None:
     counts, verdicts = graph.outcome()
     assert counts == {("true", True): 20, ("cross", True): 1}
     assert verdicts[pycolmap.image_pair_to_pair_id(1, 6)].reason == BRIDGE
+
+
+def test_the_graph_predicts_rotations_between_unpaired_images_but_not_across_a_bridge() -> None:
+    """What recovery of pairs pairwise verification rejected rests on: inside a landmark the
+    averaged rotations predict any pair's, also of two images no verified pair joins; across
+    the one pair between two landmarks, which nothing confirms, they predict nothing."""
+    graph = two_landmarks(1)
+    truth = {(p.image_id1, p.image_id2): p.rotation for p in graph.pairs}
+    graph.pairs = [p for p in graph.pairs if (p.image_id1, p.image_id2) != (2, 4)]
+    decision = reject_inconsistent_pairs(graph.pairs)
+    error = rotation_angle_deg(decision.predicted_rotation(2, 4) @ truth[(2, 4)].T)
+    assert error < 1e-3  # degrees: exact rotations, averaged
+    assert decision.predicted_rotation(4, 2) @ truth[(2, 4)] == pytest.approx(np.eye(3))
+    assert decision.predicted_rotation(2, 7) is None  # across the bridge 1-6
+    assert decision.predicted_rotation(1, 6) is None  # the bridge itself
+    assert decision.predicted_rotation(2, 99) is None  # an image the graph has not
 
 
 def test_invalid_pairs_and_options_are_reported() -> None:
@@ -539,13 +555,13 @@ def test_re_verification_scores_translations_by_the_sampson_distance() -> None:
     translations = rng.normal(size=(7, 3))
     translations /= np.linalg.norm(translations, axis=1, keepdims=True)
     rotated = rays1 @ rotation.T
-    distances = _sampson(
-        translations, np.cross(rotated, rays2), _sampson_forms(rotation, rotated, rays2)
-    )
+    normals, forms = np.cross(rotated, rays2), _sampson_forms(rotation, rotated, rays2)
     for column, t in enumerate(translations):
         skew = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
         expected = sampson_error(skew @ rotation, rays1[:, :2], rays2[:, :2])
-        np.testing.assert_allclose(distances[:, column], expected, rtol=1e-9)
+        squared = float(np.median(expected))  # half of the matches within
+        within = _within(translations, normals, forms, squared)
+        np.testing.assert_array_equal(within[:, column], expected < squared)
 
 
 def test_component_labels_partition_the_graph_as_its_connected_components():

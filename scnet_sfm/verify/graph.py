@@ -80,7 +80,13 @@ from threadpoolctl import threadpool_limits
 
 from ..colmap import ColmapDatabase
 from ..errors import ConfigError, GeometryError
-from ..two_view import GeometryOptions, estimate_geometry, explained_by_chance, is_verified
+from ..two_view import (
+    GeometryOptions,
+    epipolar_count_explained_by_chance,
+    estimate_geometry,
+    explained_by_chance,
+    is_verified,
+)
 
 # Why a pair was kept or rejected (GraphVerdict.reason).
 CONSISTENT = "consistent"  # kept: on a cycle of kept pairs and agrees with the rotations
@@ -291,7 +297,9 @@ class GraphDecision:
         verdicts: one per pair, then one per recovered pair (:func:`with_recovered`).
         max_rotation_error_deg: the agreement threshold of the final round.
         placed: by image id, (component, (3, 3) cam_from_world rotation) of each image that
-            the final averaging placed; rotations of different components are unrelated.
+            the final averaging placed; a component is joined by kept pairs on cycles, so two
+            images only a bridge joins (one pair that nothing confirms: between two
+            landmarks, say) are in different ones, whose rotations are unrelated.
     """
 
     verdicts: tuple[GraphVerdict, ...]
@@ -397,11 +405,18 @@ def reject_inconsistent_pairs(
         )
         for e, pair in enumerate(pairs)
     )
-    placed = {
-        int(graph.image_ids[node]): (int(result.components[node]), result.world[node])
+    return GraphDecision(verdicts, result.threshold, _placed(graph, result))
+
+
+def _placed(graph: _Graph, result: _Filtered) -> dict[int, tuple[int, np.ndarray]]:
+    """GraphDecision.placed: the averaged rotations, by components of the kept pairs that
+    are on cycles."""
+    cyclic = result.kept & ~_bridges(graph, result.kept)
+    components = _component_labels(graph.num_nodes, graph.node1[cyclic], graph.node2[cyclic])
+    return {
+        int(graph.image_ids[node]): (int(components[node]), result.world[node])
         for node in np.flatnonzero(np.isfinite(result.world).all(axis=(1, 2)))
     }
-    return GraphDecision(verdicts, result.threshold, placed)
 
 
 def _decide(graph: _Graph, belief: np.ndarray, options: GraphOptions) -> _Filtered:
@@ -427,8 +442,7 @@ class _Filtered:
     """Per edge: kept (E,), the rotation the averaged global rotations predict (E, 3, 3) and
     its angle to the edge's own (E,), both NaN where no averaging covered both nodes, and
     whether averaging failed on the edge's component (E,); the error up to which an edge
-    agreed; per node, the averaged cam_from_world rotations (N, 3, 3), NaN where none, and
-    the component of the kept edges it is in (N,)."""
+    agreed; per node, the averaged cam_from_world rotations (N, 3, 3), NaN where none."""
 
     kept: np.ndarray
     averaged: np.ndarray
@@ -436,7 +450,6 @@ class _Filtered:
     unjudged: np.ndarray
     threshold: float
     world: np.ndarray
-    components: np.ndarray
 
 
 def _filter_by_averaging(
@@ -463,7 +476,7 @@ def _filter_by_averaging(
     doubted = belief < 0.5
     confirmed = belief >= options.confirmed_belief
     for _ in range(options.max_iterations):
-        averaged, unjudged, world, components = _averaged_relative_rotations(graph, kept, options)
+        averaged, unjudged, world = _averaged_relative_rotations(graph, kept, options)
         with np.errstate(invalid="ignore"):
             errors = _angles_deg(np.swapaxes(graph.rotations, 1, 2) @ averaged)
         threshold = _rotation_threshold(errors[kept], options) if fixed is None else fixed
@@ -479,7 +492,7 @@ def _filter_by_averaging(
         if np.array_equal(updated, kept):
             break
         kept = updated
-    return _Filtered(kept, averaged, errors, unjudged, threshold, world, components)
+    return _Filtered(kept, averaged, errors, unjudged, threshold, world)
 
 
 def _rotation_threshold(kept_errors: np.ndarray, options: GraphOptions) -> float:
@@ -702,15 +715,14 @@ def _component_labels(num_nodes: int, node1: np.ndarray, node2: np.ndarray) -> n
 
 def _averaged_relative_rotations(
     graph: _Graph, kept: np.ndarray, options: GraphOptions
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Average rotations over each component of ``kept`` that has a cycle and predict every
     edge's relative rotation from them.
 
     Returns:
         (E, 3, 3) cam2_from_cam1 from the averaged rotations (NaN where the edge's nodes are
         not in one averaged component), (E,) whether the edge lies in a component whose
-        averaging failed, the (N, 3, 3) cam_from_world rotations (NaN where none) and the
-        (N,) component of each node.
+        averaging failed, and the (N, 3, 3) cam_from_world rotations (NaN where none).
     """
     labels = _component_labels(graph.num_nodes, graph.node1[kept], graph.node2[kept])
     global_rotations = np.full((graph.num_nodes, 3, 3), np.nan)
@@ -728,7 +740,7 @@ def _averaged_relative_rotations(
     first, second = global_rotations[graph.node1], global_rotations[graph.node2]
     same = labels[graph.node1] == labels[graph.node2]
     averaged = np.where(same[:, None, None], second @ np.swapaxes(first, 1, 2), np.nan)
-    return averaged, same & failed[graph.node1], global_rotations, labels
+    return averaged, same & failed[graph.node1], global_rotations
 
 
 def _average_rotations(
@@ -1067,14 +1079,15 @@ def reverify_rejected(
     found = {}
     for verdict in decision.verdicts:
         revisable = not verdict.kept or verdict.reason == LOOSE
-        if not revisable or verdict.averaged_rotation is None:
+        predicted = verdict.averaged_rotation
+        if not revisable or predicted is None:
             continue
         bound = min(decision.max_rotation_error_deg, verdict.rotation_error_deg)
         candidate = _graph_guided_geometry(
             database,
             graph,
             verdict.pair_id,
-            verdict.averaged_rotation,
+            predicted,
             bound,
             geometry,
             max_chance_probability,
@@ -1103,7 +1116,11 @@ def recover_unverified(
 
     Args:
         pair_ids: the pairs to try, e.g. those pairwise verification decided without a
-            verified geometry; pairs that one averaging did not place are skipped.
+            verified geometry. Pairs whose images the averaging did not place in one
+            component of pairs on cycles are skipped (``GraphDecision.placed``): across a
+            bridge the rotation rests on one pair that nothing confirms, and in a database of
+            several scenes joined by such pairs, trying every pair between them was most of
+            the stage's time.
 
     Returns:
         The new geometry by pair id, for the pairs that have one.
@@ -1162,7 +1179,14 @@ def _graph_guided_geometry(
     matches = _raw_matches(database, pair_id)
     rays1, rays2, threshold = _matched_rays(database, graph, pair_id, matches, geometry)
     agree = _agreeing_with_rotation(rays1, rays2, predicted, threshold)
-    if agree.sum() < geometry.min_num_inliers:
+    cameras = _cameras_of(database, graph.cameras, image_id1, image_id2)
+    # The estimate's inliers are some of the agreeing matches. Where random matches fill an
+    # epipolar band as easily as these agree, estimating them is futile, and pycolmap's
+    # estimate was most of the recovery's time on real matches (docs/verification.md).
+    futile = epipolar_count_explained_by_chance(
+        int(agree.sum()), len(matches), *cameras, geometry.max_error_px, max_chance_probability
+    )
+    if agree.sum() < geometry.min_num_inliers or futile:
         return None
     database_cameras = database.cameras()
     images = database.images()
@@ -1178,7 +1202,6 @@ def _graph_guided_geometry(
     )
     if not is_verified(candidate, geometry):
         return None
-    cameras = _cameras_of(database, graph.cameras, image_id1, image_id2)
     chance = explained_by_chance(
         candidate, len(matches), *cameras, geometry.max_error_px, max_chance_probability
     )
@@ -1234,25 +1257,29 @@ def _agreeing_with_rotation(
     # on every match: the right translation explains its share of the subset and stays among
     # them.
     subset = rng.choice(usable, size=min(len(usable), _PRESCORED_MATCHES), replace=False)
-    prescores = (_sampson(translations, normals[subset], forms[subset]) < squared).sum(axis=0)
+    prescores = _within(translations, normals[subset], forms[subset], squared).sum(axis=0)
     promising = translations[np.argsort(-prescores, kind="stable")[:_FULLY_SCORED]]
-    explained = _sampson(promising, normals, forms) < squared  # (M, candidates)
+    explained = _within(promising, normals, forms, squared)  # (M, candidates)
     counts = explained.sum(axis=0)
     if counts.max() == 0:
         return best
     return finite & explained[:, np.argmax(counts)]  # the first of the largest sets
 
 
-def _sampson(translations: np.ndarray, normals: np.ndarray, forms: np.ndarray) -> np.ndarray:
-    """(M, T) squared Sampson distance of each match to E = [t]x R for each of the (T, 3)
-    ``translations``: (t . normal)^2 / t^T S t, with the (M, 3) ``normals`` and the (M, 6)
-    quadratic ``forms`` of :func:`_sampson_forms`. Two matrix products score every candidate
-    at once, where elementwise terms per candidate dominated the stage (docs/performance.md)."""
+def _within(
+    translations: np.ndarray, normals: np.ndarray, forms: np.ndarray, squared: float
+) -> np.ndarray:
+    """(M, T) whether each match's squared Sampson distance to E = [t]x R, for each of the
+    (T, 3) ``translations``, is below ``squared``: (t . normal)^2 < squared t^T S t, with the
+    (M, 3) ``normals`` and the (M, 6) quadratic ``forms`` of :func:`_sampson_forms` (the
+    distance's denominator multiplied out: a division over every candidate and match was
+    most of the search's time). Two matrix products score every candidate at once, where
+    elementwise terms per candidate dominated the stage (docs/performance.md)."""
     tx, ty, tz = translations.T
     monomials = np.stack([tx * tx, ty * ty, tz * tz, 2 * tx * ty, 2 * tx * tz, 2 * ty * tz])
     residuals = normals @ translations.T
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return residuals * residuals / (forms @ monomials)
+    residuals *= residuals
+    return residuals < squared * (forms @ monomials)
 
 
 def _sampson_forms(rotation: np.ndarray, rotated: np.ndarray, rays2: np.ndarray) -> np.ndarray:
