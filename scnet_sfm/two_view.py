@@ -325,32 +325,14 @@ def chance_log10_probability(
         log10 P(Binomial(num_matches, p) >= number of inliers), <= 0; -inf when it underflows.
     """
 
-    return _chance_log10(
-        len(geometry.inlier_matches),
-        num_matches,
-        camera1,
-        camera2,
-        max_error_px,
-        is_homography(geometry),
-    )
-
-
-def _chance_log10(
-    num_inliers: int,
-    num_matches: int,
-    camera1: pycolmap.Camera,
-    camera2: pycolmap.Camera,
-    max_error_px: float,
-    homography: bool,
-) -> float:
     def band_probability(camera: pycolmap.Camera) -> float:
         area = float(camera.width) * float(camera.height)
-        if homography:
+        if is_homography(geometry):
             return np.pi * max_error_px**2 / area
         return 2 * np.sqrt(2) * max_error_px * np.hypot(camera.width, camera.height) / area
 
     probability = min(max(band_probability(camera1), band_probability(camera2)), 1.0)
-    return binomial_tail_log10(num_inliers, num_matches, probability)
+    return binomial_tail_log10(len(geometry.inlier_matches), num_matches, probability)
 
 
 def binomial_tail_log10(successes: int, trials: int, probability: float) -> float:
@@ -390,22 +372,6 @@ def explained_by_chance(
     if max_probability >= 1:
         return False
     chance = chance_log10_probability(geometry, num_matches, camera1, camera2, max_error_px)
-    return chance >= np.log10(max_probability)
-
-
-def epipolar_count_explained_by_chance(
-    num_inliers: int,
-    num_matches: int,
-    camera1: pycolmap.Camera,
-    camera2: pycolmap.Camera,
-    max_error_px: float,
-    max_probability: float,
-) -> bool:
-    """:func:`explained_by_chance` for ``num_inliers`` of an epipolar model (F or E), before
-    any geometry is estimated."""
-    if max_probability >= 1:
-        return False
-    chance = _chance_log10(num_inliers, num_matches, camera1, camera2, max_error_px, False)
     return chance >= np.log10(max_probability)
 
 

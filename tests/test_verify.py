@@ -373,26 +373,6 @@ def test_chance_probability_grows_with_matches_and_is_smaller_for_homographies()
     assert chance_log10_probability(geometry, 1000, camera, camera, 4.0) < -30
 
 
-def test_a_count_is_judged_by_chance_as_an_epipolar_geometry_with_as_many_inliers():
-    from scnet_sfm.two_view import epipolar_count_explained_by_chance, explained_by_chance
-
-    camera = pycolmap.Camera(
-        model="SIMPLE_PINHOLE", width=640, height=480, params=[600.0, 320.0, 240.0]
-    )
-    geometry = pycolmap.TwoViewGeometry()
-    geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
-    for inliers in (20, 30, 45, 60, 90):
-        geometry.inlier_matches = np.zeros((inliers, 2), np.uint32)
-        expected = explained_by_chance(geometry, 1000, camera, camera, 4.0, 1e-10)
-        assert epipolar_count_explained_by_chance(inliers, 1000, camera, camera, 4.0, 1e-10) is (
-            expected
-        )
-    assert {
-        epipolar_count_explained_by_chance(n, 1000, camera, camera, 4.0, 1e-10) for n in (20, 90)
-    } == {True, False}
-    assert not epipolar_count_explained_by_chance(20, 1000, camera, camera, 4.0, 1.0)  # off
-
-
 @pytest.mark.parametrize(
     ("successes", "trials", "probability"),
     [(37, 200, 0.1), (1, 5, 0.5), (5, 5, 0.3), (120, 400, 0.02), (0, 10, 0.2)],

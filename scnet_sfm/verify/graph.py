@@ -80,13 +80,7 @@ from threadpoolctl import threadpool_limits
 
 from ..colmap import ColmapDatabase
 from ..errors import ConfigError, GeometryError
-from ..two_view import (
-    GeometryOptions,
-    epipolar_count_explained_by_chance,
-    estimate_geometry,
-    explained_by_chance,
-    is_verified,
-)
+from ..two_view import GeometryOptions, estimate_geometry, explained_by_chance, is_verified
 
 # Why a pair was kept or rejected (GraphVerdict.reason).
 CONSISTENT = "consistent"  # kept: on a cycle of kept pairs and agrees with the rotations
@@ -1183,8 +1177,11 @@ def _graph_guided_geometry(
     # The estimate's inliers are some of the agreeing matches. Where random matches fill an
     # epipolar band as easily as these agree, estimating them is futile, and pycolmap's
     # estimate was most of the recovery's time on real matches (docs/verification.md).
-    futile = epipolar_count_explained_by_chance(
-        int(agree.sum()), len(matches), *cameras, geometry.max_error_px, max_chance_probability
+    agreeing = pycolmap.TwoViewGeometry()
+    agreeing.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    agreeing.inlier_matches = matches[agree]
+    futile = explained_by_chance(
+        agreeing, len(matches), *cameras, geometry.max_error_px, max_chance_probability
     )
     if agree.sum() < geometry.min_num_inliers or futile:
         return None
