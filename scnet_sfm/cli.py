@@ -150,7 +150,8 @@ VERIFY_FLAGS = (
     KeyFlag(
         "--graph/--no-graph",
         "use_graph",
-        "then reject the pairs the view graph contradicts (on by default)",
+        "then reject the pairs the view graph contradicts and recover rejected ones it "
+        "explains (on by default)",
     ),
 )
 RECONSTRUCT_FLAGS = (
