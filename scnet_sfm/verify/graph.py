@@ -1102,7 +1102,7 @@ def recover_unverified(
     """Geometries for pairs that pairwise verification rejected and that the graph explains.
 
     A wide baseline with a few percent of true matches among thousands fails the pairwise
-    test: its RANSAC finds the outliers' model, or none (Strecha fountain-P11's 0-10 and 1-10
+    test: its RANSAC finds the outliers' model, or none (Strecha fountain-P11's 0-9 and 1-10
     with mutual nearest neighbours). Where the averaged rotations place both of its images,
     the rotation between them is known, and the raw matches that agree with it for one
     translation are mostly the true ones; pycolmap estimates them as for a rejected pair
