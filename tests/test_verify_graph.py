@@ -224,6 +224,7 @@ def test_cli_graph_flag_and_dry_run(verified, tiny_weights):
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert '"graph_reverified": 1' in result.output
+    assert '"graph_recovered": 0' in result.output
     with ColmapDatabase(path) as db:
         assert wrong in db.verified_pair_ids()  # a dry run changes nothing
 
