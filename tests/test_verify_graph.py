@@ -126,21 +126,21 @@ def test_a_rejected_pair_whose_matches_agree_with_the_graph_is_re_verified(verif
     assert load_journal(path)[wrong].num_inliers == len(recovered.inlier_matches)
 
 
-def bury_in_random_matches(path, pair_id: int, keep_true: bool) -> np.ndarray:
+def bury_in_random_matches(path, pair_id: int, num_true: int | None = None) -> np.ndarray:
     """Reject a verified pair as pairwise verification would, its raw matches replaced with
-    twelve random ones per true inlier (about 8 % true), or with random ones alone; returns
-    the true inliers."""
+    ``num_true`` of its true inliers (all by default) among twelve random matches per true
+    inlier (about 8 % true); returns the true inliers kept."""
     image_ids = pycolmap.pair_id_to_image_pair(pair_id)
     with ColmapDatabase(path) as db:
-        true = db.geometry(*image_ids).inlier_matches
+        inliers = db.geometry(*image_ids).inlier_matches
         sizes = [len(db.keypoints(image_id)) for image_id in image_ids]
         db.write_geometries([(*image_ids, None)])
+    true = inliers[:num_true]
     rng = np.random.default_rng(0)
-    noise = np.stack([rng.integers(0, size, 12 * len(true)) for size in sizes], axis=1)
-    matches = np.concatenate([true, noise]) if keep_true else noise
+    noise = np.stack([rng.integers(0, size, 12 * len(inliers)) for size in sizes], axis=1)
     raw = pycolmap.Database.open(str(path))
     raw.delete_matches(*image_ids)
-    raw.write_matches(*image_ids, matches.astype(np.uint32))
+    raw.write_matches(*image_ids, np.concatenate([true, noise]).astype(np.uint32))
     raw.close()
     return true
 
@@ -153,7 +153,7 @@ def test_a_pair_pairwise_verification_rejected_is_recovered_where_the_graph_expl
     image_ids = pycolmap.pair_id_to_image_pair(pair_id)
     with ColmapDatabase(path) as db:
         true_rotation = db.geometry(*image_ids).cam2_from_cam1.rotation.matrix()
-    true = bury_in_random_matches(path, pair_id, keep_true=True)
+    true = bury_in_random_matches(path, pair_id)
     decisions = []
     report = verify_view_graph(path, NO_CALIBRATION, QUIET, decisions.append)
     assert (report.graph_rejected, report.graph_recovered) == (0, 1)
@@ -173,10 +173,14 @@ def test_a_pair_pairwise_verification_rejected_is_recovered_where_the_graph_expl
     assert load_journal(path)[pair_id].num_inliers == len(inliers)
 
 
-def test_a_rejected_pair_of_random_matches_is_not_recovered(verified):
+@pytest.mark.parametrize("num_true", [0, 20])
+def test_a_rejected_pair_that_chance_explains_is_not_recovered(verified, num_true):
+    """Random matches alone (no model near the graph's rotation), or 20 true ones among them:
+    they agree with the graph's rotation, and only the chance test tells them from a true
+    pair's hundreds (without it the pair is recovered)."""
     path = verified.database_path
     pair_id = wrong_pair(verified)
-    bury_in_random_matches(path, pair_id, keep_true=False)
+    bury_in_random_matches(path, pair_id, num_true)
     report = verify_view_graph(path, NO_CALIBRATION, QUIET)
     assert report.graph_recovered == 0
     with ColmapDatabase(path) as db:
@@ -240,7 +244,7 @@ def test_view_graph_recording(verified, tmp_path):
     with ColmapDatabase(verified.database_path) as db:
         names = {image_id: image.name for image_id, image in db.images().items()}
         buried = sorted(db.verified_pair_ids())[2]
-    bury_in_random_matches(verified.database_path, buried, keep_true=True)
+    bury_in_random_matches(verified.database_path, buried)
     with viz.recording(rrd) as opened:
         verify_view_graph(
             verified.database_path,
