@@ -9,7 +9,7 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import rrd_entities, rrd_rows
+from conftest import counting_matches, rrd_entities, rrd_rows
 from scipy.spatial.transform import Rotation
 
 from scnet_sfm import colmap
@@ -174,15 +174,19 @@ def test_a_pair_pairwise_verification_rejected_is_recovered_where_the_graph_expl
 
 
 @pytest.mark.parametrize("num_true", [0, 20])
-def test_a_rejected_pair_that_chance_explains_is_not_recovered(verified, num_true):
+def test_a_rejected_pair_that_chance_explains_is_not_recovered(verified, num_true, monkeypatch):
     """Random matches alone (no model near the graph's rotation), or 20 true ones among them:
     they agree with the graph's rotation, and only the chance test tells them from a true
-    pair's hundreds (without it the pair is recovered)."""
+    pair's hundreds (without it the pair is recovered). A set of agreeing matches that chance
+    explains is not even handed to pycolmap."""
     path = verified.database_path
     pair_id = wrong_pair(verified)
     bury_in_random_matches(path, pair_id, num_true)
+    seen = []
+    monkeypatch.setattr(pycolmap, "estimate_two_view_geometry", counting_matches(seen))
     report = verify_view_graph(path, NO_CALIBRATION, QUIET)
     assert report.graph_recovered == 0
+    assert seen == []  # nothing else in this graph is estimated again either
     with ColmapDatabase(path) as db:
         assert pair_id not in db.verified_pair_ids()
 
