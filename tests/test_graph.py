@@ -298,6 +298,32 @@ def test_the_graph_predicts_rotations_between_unpaired_images_but_not_across_a_b
     assert decision.predicted_rotation(2, 99) is None  # an image the graph has not
 
 
+def test_recovery_tries_the_pairs_that_close_a_triangle_of_kept_pairs(monkeypatch) -> None:
+    """A pair pairwise verification rejected is tried where a kept pair of each of its images
+    reaches one third image, and not where the averaged rotations place both images but no
+    third image joins them, nor across a bridge."""
+    graph_module = importlib.import_module("scnet_sfm.verify.graph")
+    rng = np.random.default_rng(3)
+    world_to_camera = {i: random_rotation(rng) for i in range(1, 9)}
+    graph = LabelledGraph([], {})
+    ring = [(1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 1), (1, 3)]
+    for a, b in [*ring, (7, 8), (6, 7)]:  # 7-8 hangs off the ring by the bridge 6-7
+        graph.add(a, b, world_to_camera[b] @ world_to_camera[a].T, "true")
+    decision = reject_inconsistent_pairs(graph.pairs)
+    tried = []
+
+    def record(database, graph, pair_id, *args):
+        tried.append(pycolmap.pair_id_to_image_pair(pair_id))
+
+    monkeypatch.setattr(graph_module, "_graph_guided_geometry", record)
+    candidates = [(1, 4), (2, 5), (2, 4), (6, 8)]
+    ids = [pycolmap.image_pair_to_pair_id(a, b) for a, b in candidates]
+    graph_module.recover_unverified(None, None, decision, ids, GeometryOptions(), 1e-10)
+    # 1-4 and 2-4 share image 3; 2-5 shares none; 6-8 shares 7, but only across the bridge.
+    assert tried == [(1, 4), (2, 4)]
+    assert decision.predicted_rotation(6, 8) is None
+
+
 def test_invalid_pairs_and_options_are_reported() -> None:
     identity = np.eye(3)
     pair_id = pycolmap.image_pair_to_pair_id(1, 2)

@@ -1110,19 +1110,29 @@ def recover_unverified(
 
     Args:
         pair_ids: the pairs to try, e.g. those pairwise verification decided without a
-            verified geometry. Pairs whose images the averaging did not place in one
-            component of pairs on cycles are skipped (``GraphDecision.placed``): across a
-            bridge the rotation rests on one pair that nothing confirms, and in a database of
-            several scenes joined by such pairs, trying every pair between them was most of
-            the stage's time.
+            verified geometry. Only pairs whose two images the averaging placed in one
+            component of pairs on cycles (``GraphDecision.placed``) and that a kept pair of
+            each joins to one third image are tried: across a bridge the rotation rests on
+            one pair that nothing confirms, and a pair with such a third image closes a
+            triangle of kept pairs, which is where a missed overlap lies (every pair
+            recovered on the development scenes has one). Trying every placed pair was most
+            of the stage's time in a database of several scenes that wrong bridges joined.
 
     Returns:
         The new geometry by pair id, for the pairs that have one.
     """
+    neighbours: dict[int, set[int]] = {}
+    for verdict in decision.verdicts:
+        if verdict.kept:
+            image_id1, image_id2 = pycolmap.pair_id_to_image_pair(verdict.pair_id)
+            neighbours.setdefault(image_id1, set()).add(image_id2)
+            neighbours.setdefault(image_id2, set()).add(image_id1)
     found = {}
     for pair_id in pair_ids:
-        predicted = decision.predicted_rotation(*pycolmap.pair_id_to_image_pair(pair_id))
-        if predicted is None:
+        image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
+        predicted = decision.predicted_rotation(image_id1, image_id2)
+        shared = neighbours.get(image_id1, set()) & neighbours.get(image_id2, set())
+        if predicted is None or not shared:
             continue
         candidate = _graph_guided_geometry(
             database,
