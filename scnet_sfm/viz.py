@@ -453,6 +453,8 @@ def _verify_view(rrb):
 _KEPT_COLOR = (40, 200, 80)
 _REJECTED_COLOR = (230, 40, 40)
 _RECOVERED_COLOR = (40, 120, 230)
+# verify.graph.RECOVERED, written out: importing scnet_sfm.verify here would load torch.
+_RECOVERED = "recovered"
 
 
 def log_view_graph(opened: Recording, decision, names: dict[int, str]) -> None:
@@ -470,8 +472,8 @@ def log_view_graph(opened: Recording, decision, names: dict[int, str]) -> None:
         static=True,
     )
     groups = {
-        "kept": [v for v in decision.verdicts if v.kept and v.reason != "recovered"],
-        "recovered": [v for v in decision.verdicts if v.reason == "recovered"],
+        "kept": [v for v in decision.verdicts if v.kept and v.reason != _RECOVERED],
+        "recovered": [v for v in decision.verdicts if v.reason == _RECOVERED],
         "rejected": [v for v in decision.verdicts if not v.kept],
     }
     colors = {"kept": _KEPT_COLOR, "recovered": _RECOVERED_COLOR, "rejected": _REJECTED_COLOR}

@@ -146,7 +146,7 @@ def bury_in_random_matches(path, pair_id: int, num_true: int | None = None) -> n
 
 
 def test_a_pair_pairwise_verification_rejected_is_recovered_where_the_graph_explains_it(
-    verified, tmp_path
+    verified,
 ):
     path = verified.database_path
     pair_id = wrong_pair(verified)

@@ -385,7 +385,8 @@ def reject_inconsistent_pairs(
     # each limit scans the loaded libraries (5 ms), and averaging runs once per component.
     with threadpool_limits(1, user_api="openmp"):
         result = _decide(graph, belief, options)
-    reasons = _reasons(graph, result)
+    bridges = _bridges(graph, result.kept)  # kept pairs on no cycle of kept pairs
+    reasons = _reasons(result, bridges)
     num_triangles = np.bincount(triangles.ravel(), minlength=graph.num_edges)
     verdicts = tuple(
         GraphVerdict(
@@ -399,13 +400,15 @@ def reject_inconsistent_pairs(
         )
         for e, pair in enumerate(pairs)
     )
-    return GraphDecision(verdicts, result.threshold, _placed(graph, result))
+    return GraphDecision(verdicts, result.threshold, _placed(graph, result, bridges))
 
 
-def _placed(graph: _Graph, result: _Filtered) -> dict[int, tuple[int, np.ndarray]]:
+def _placed(
+    graph: _Graph, result: _Filtered, bridges: np.ndarray
+) -> dict[int, tuple[int, np.ndarray]]:
     """GraphDecision.placed: the averaged rotations, by components of the kept pairs that
-    are on cycles."""
-    cyclic = result.kept & ~_bridges(graph, result.kept)
+    are on cycles (not ``bridges``)."""
+    cyclic = result.kept & ~bridges
     components = _component_labels(graph.num_nodes, graph.node1[cyclic], graph.node2[cyclic])
     return {
         int(graph.image_ids[node]): (int(components[node]), result.world[node])
@@ -498,12 +501,13 @@ def _rotation_threshold(kept_errors: np.ndarray, options: GraphOptions) -> float
     return max(options.max_rotation_error_deg, options.rotation_error_scale * np.median(measured))
 
 
-def _reasons(graph: _Graph, result: _Filtered) -> list[str]:
-    """Reason of each pair's verdict (the module's CONSISTENT ... UNSUPPORTED)."""
+def _reasons(result: _Filtered, bridges: np.ndarray) -> list[str]:
+    """Reason of each pair's verdict (the module's CONSISTENT ... UNSUPPORTED); ``bridges``:
+    the kept pairs on no cycle of kept pairs."""
     disagrees = result.errors > result.threshold
     rejected = np.where(disagrees, ROTATION, UNSUPPORTED)
     judged = np.where(result.unjudged, UNJUDGED, np.where(disagrees, LOOSE, CONSISTENT))
-    kept = np.where(_bridges(graph, result.kept), BRIDGE, judged)
+    kept = np.where(bridges, BRIDGE, judged)
     return np.where(result.kept, kept, rejected).tolist()
 
 
@@ -1073,15 +1077,14 @@ def reverify_rejected(
     found = {}
     for verdict in decision.verdicts:
         revisable = not verdict.kept or verdict.reason == LOOSE
-        predicted = verdict.averaged_rotation
-        if not revisable or predicted is None:
+        if not revisable or verdict.averaged_rotation is None:
             continue
         bound = min(decision.max_rotation_error_deg, verdict.rotation_error_deg)
         candidate = _graph_guided_geometry(
             database,
             graph,
             verdict.pair_id,
-            predicted,
+            verdict.averaged_rotation,
             bound,
             geometry,
             max_chance_probability,
