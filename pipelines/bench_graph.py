@@ -34,7 +34,6 @@ from scnet_sfm import baselines
 from scnet_sfm import graph_benchmark as gb
 from scnet_sfm.device import DEVICES, resolve_device
 from scnet_sfm.errors import ScnetError
-from scnet_sfm.extract import ExtractionOptions
 from scnet_sfm.model.weights import default_weights_path
 from scnet_sfm.reconstruct import MAPPERS
 from scnet_sfm.two_view import GeometryOptions
@@ -48,14 +47,6 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
         return [int(s) for value in values for s in value.replace(",", " ").split()]
     except ValueError as error:
         raise click.BadParameter(f"seeds must be integers: {error}") from None
-
-
-def parse_named_folder(value: str) -> tuple[str, Path]:
-    """``NAME=FOLDER`` of an existing folder."""
-    name, separator, folder = value.partition("=")
-    if not (separator and name and Path(folder).is_dir()):
-        raise click.BadParameter(f"expected NAME=FOLDER of an existing folder, got {value!r}")
-    return name, Path(folder)
 
 
 @click.command()
@@ -155,17 +146,8 @@ def main(
             scenes.append(gb.phototourism_scene(phototourism, max_image_size, threads))
         if strecha is not None:
             scenes += gb.strecha_scenes(strecha, threads)
-        for values, one_camera in ((pseudo, False), (pseudo_one_camera, True)):
-            extraction = ExtractionOptions(
-                max_image_size=max_image_size,
-                single_camera=one_camera,
-                device="cpu",
-                num_threads=threads,
-            )
-            scenes += [
-                gb.pseudo_scene(name, folder, options, extraction)
-                for name, folder in map(parse_named_folder, values)
-            ]
+        scenes += gb.pseudo_scenes(pseudo, False, options, max_image_size)
+        scenes += gb.pseudo_scenes(pseudo_one_camera, True, options, max_image_size)
         if not scenes:
             raise click.UsageError(
                 "no scene: give --rendered-seeds, --phototourism, --strecha or --pseudo"

@@ -1,38 +1,57 @@
-"""Choose SC-Net weights on reconstructed scenes, never on the test scenes.
+"""Choose SC-Net weights on reconstructed scenes, never on the test scenes; measure them
+against COLMAP over several RANSAC seeds.
 
-    nice -n 10 python pipelines/compare_weights.py SCENES_DIR/sacre_coeur SCENES_DIR/freiburg \
+    nice -n 10 python pipelines/compare_weights.py \
+        --pseudo sacre_coeur=DATA/sacre_coeur/images \
+        --pseudo-one-camera freiburg=DATA/photos/freiburg/images \
+        --strecha DATA/strecha \
         --weights scnet_sfm/model/weights/scnet-small.safetensors \
         --weights RUN_DIR/checkpoints/step_0004500.safetensors \
         --work outputs/compare_weights --output outputs/compare_weights.md \
         --seed 0 --seed 1 --seed 2
 
-Every scene folder is one that ``pipelines/finetune_real.py`` builds (SCENES_DIR is its
-``OUT/scenes``): ``sparse/0`` (COLMAP's
-model, the pseudo ground truth, as YFCC's and SUN3D's were made), ``raw.db`` (mutual nearest-
-neighbour matches) and ``colmap.db`` (COLMAP's ratio-test matches, with its geometries). Each
-method verifies a fresh copy of each database under ``--work``: the ``colmap`` baseline
-(``scnet_sfm.baselines``) and the hybrid mode of ``scnet-sfm verify`` with each weights file;
-``scnet_sfm.evaluate`` scores the copy against the model (pairs of registered images only).
-A checkpoint's method name is ``<run folder>-<step>``; other weights are named by their stem.
+Scenes, each verified with both raw-match variants (``mnn``: mutual nearest neighbours, no
+ratio test; ``ratio``: COLMAP's ratio test):
 
-The ratio variant is biased towards ``colmap``: the model was built from COLMAP's verification of
-exactly those matches. The mutual-nearest-neighbour variant has no such bias.
+- held-apart scenes, the ones weights are chosen on (docs/experiments.md, "How weights are
+  chosen"): ``--pseudo`` / ``--pseudo-one-camera`` photo folders, labelled by COLMAP's own
+  model of them and built once under ``--work`` (``graph_benchmark.pseudo_scene``, the scenes
+  of ``pipelines/bench_graph.py``), and SCENE folders that ``pipelines/finetune_real.py``
+  builds (its ``OUT/scenes/<scene>``: ``sparse/0``, the model; ``raw.db``, the mnn matches;
+  ``colmap.db``, COLMAP's ratio-test matches);
+- test scenes, reported apart and never part of the choice: ``--strecha``, every folder with
+  ``images/`` and ``gt.json`` under it (``graph_benchmark.strecha_scenes``).
+
+Raw databases are built once under ``--work/raw``. Each method verifies a fresh copy of each
+raw database per seed: the ``colmap`` baseline (``scnet_sfm.baselines``) and ``scnet-sfm
+verify`` with its defaults (the view-graph stage included) and each weights file;
+``scnet_sfm.evaluate`` scores the copy (for a pseudo scene, the pairs of images its model
+registered). A checkpoint's method name is ``<run folder>-<step>``; other weights are named by
+their stem. The output: every row, then per group of scenes the mean over its rows of each
+method (the rule reads the held-apart one) and each method's gap to COLMAP per matching.
+
+The ratio variant of a pseudo scene is biased towards ``colmap``: the model was built from
+COLMAP's verification of exactly those matches. The mnn variant has no such bias.
 """
 
 import zlib  # noqa: F401  (before pycolmap; see scnet_sfm/__init__.py)
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
 
 from scnet_sfm import baselines
 from scnet_sfm import evaluate as ev
+from scnet_sfm import graph_benchmark as gb
 from scnet_sfm.baselines import MethodResult, Verifier
 from scnet_sfm.device import DEVICES
 from scnet_sfm.errors import DatabaseError, ScnetError
 from scnet_sfm.two_view import GeometryOptions
 from scnet_sfm.verify import VerifyOptions, VerifyRun
 
-VARIANTS = {"mnn": "raw.db", "ratio": "colmap.db"}
+# The raw database of each variant in a finetune_real scene folder.
+FINETUNE_DATABASES = {"mnn": "raw.db", "ratio": "colmap.db"}
+HELD_APART, TEST = "held-apart scenes (the rule)", "test scenes (never for choosing)"
 COLUMNS = (
     "scene",
     "matching",
@@ -48,8 +67,41 @@ COLUMNS = (
 )
 
 
+@dataclass(frozen=True)
+class Scene:
+    """One scene to compare on.
+
+    Attributes:
+        name: its name in the table.
+        group: :data:`HELD_APART` or :data:`TEST`.
+        databases: the raw database of each matching variant.
+        ground_truth: a COLMAP model folder or gt.json.
+    """
+
+    name: str
+    group: str
+    databases: dict[str, Path]
+    ground_truth: Path
+
+
+def finetune_scene(folder: Path) -> Scene:
+    """A held-apart scene folder built by ``pipelines/finetune_real.py``."""
+    databases = {variant: folder / name for variant, name in FINETUNE_DATABASES.items()}
+    model = folder / "sparse" / "0"
+    for path in (model, *databases.values()):
+        if not path.exists():
+            raise DatabaseError(f"{path} not found: build it with pipelines/finetune_real.py")
+    return Scene(folder.name, HELD_APART, databases, model)
+
+
+def bench_scene(scene: gb.BenchScene, options: gb.BenchOptions) -> Scene:
+    """A benchmark scene (Strecha or pseudo) with its raw databases, built when missing."""
+    group = TEST if scene.kind == "strecha" else HELD_APART
+    return Scene(scene.name, group, gb.raw_databases(scene, options), scene.gt_path)
+
+
 def methods(weights: list[Path], run: VerifyRun, geometry: GeometryOptions) -> dict[str, Verifier]:
-    """COLMAP's verification and the hybrid mode with each weights file, by name."""
+    """COLMAP's verification and verify's defaults with each weights file, by name."""
     table = {"colmap": baselines.baseline_verifiers(geometry, run.num_threads)["colmap"]}
     for path in weights:
         options = VerifyOptions(weights=path, geometry=geometry)
@@ -58,21 +110,28 @@ def methods(weights: list[Path], run: VerifyRun, geometry: GeometryOptions) -> d
 
 
 def compare_scene(
-    scene: Path, weights: list[Path], work: Path, run: VerifyRun, seed: int
+    scene: Scene, weights: list[Path], work: Path, run: VerifyRun, seed: int
 ) -> list[MethodResult]:
     """Every method on both variants of one scene, with one RANSAC seed."""
-    gt = ev.load_ground_truth(scene / "sparse" / "0")
+    gt = ev.load_ground_truth(scene.ground_truth)
     rows = []
-    for variant, filename in VARIANTS.items():
-        raw = scene / filename
-        if not raw.is_file():
-            raise DatabaseError(f"{raw} not found: build the scene with pipelines/finetune_real.py")
+    for variant, raw in scene.databases.items():
         for method, verify in methods(weights, run, GeometryOptions(random_seed=seed)).items():
-            copy = work / scene.name / variant / f"{method}-seed{seed}.db"
+            copy = work / "runs" / scene.name / variant / f"{method}-seed{seed}.db"
             result = baselines.verify_and_evaluate(verify, raw, copy, gt)
             rows.append(result.row(scene.name, variant, method, seed))
             click.echo(baselines.table_row(rows[-1], COLUMNS), err=True)
     return rows
+
+
+def report(rows: list[MethodResult], groups: dict[str, str]) -> str:
+    """Every row, then per group of scenes the method means and the gaps to COLMAP."""
+    text = baselines.table(rows, COLUMNS)
+    for group in dict.fromkeys(groups.values()):
+        own = [row for row in rows if groups[row.scene] == group]
+        summary = baselines.method_summary(own)
+        text += f"\n\n{group}:\n\n{summary}\n\n{baselines.gap_summary(own)}"
+    return text
 
 
 def _label(path: Path) -> str:
@@ -83,8 +142,29 @@ def _label(path: Path) -> str:
 
 
 @click.command()
-@click.argument(
-    "scenes", nargs=-1, required=True, type=click.Path(file_okay=False, exists=True, path_type=Path)
+@click.argument("folders", nargs=-1, type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option(
+    "--pseudo",
+    multiple=True,
+    metavar="NAME=FOLDER",
+    help="held-apart photos labelled by COLMAP's own model of them, one camera per photo",
+)
+@click.option(
+    "--pseudo-one-camera",
+    multiple=True,
+    metavar="NAME=FOLDER",
+    help="likewise, frames of one camera",
+)
+@click.option(
+    "--strecha",
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    help="test scenes (images/ + gt.json each), reported apart from the held-apart ones",
+)
+@click.option(
+    "--max-image-size",
+    default=1024,
+    show_default=True,
+    help="longer side of the --pseudo photos (Strecha: full size)",
 )
 @click.option(
     "--weights",
@@ -107,13 +187,25 @@ def _label(path: Path) -> str:
     help="RANSAC seed (repeatable: single pairs swing these small scenes, so average seeds)",
 )
 @click.option("--device", type=click.Choice(DEVICES), default="auto")
-def main(scenes, weights, work, output, threads, seeds, device) -> None:
-    """Compare COLMAP's verification and SC-Net WEIGHTS on reconstructed SCENES."""
+def main(
+    folders, pseudo, pseudo_one_camera, strecha, max_image_size, weights, work, output, threads,
+    seeds, device,
+) -> None:  # fmt: skip
+    """Compare COLMAP's verification and SC-Net WEIGHTS on held-apart and test scenes
+    (FOLDERS: scene folders of pipelines/finetune_real.py)."""
     labels = [_label(path) for path in weights]
     if len(set(labels)) != len(labels) or "colmap" in labels:
         raise click.ClickException(f"weights need distinct file names, got {labels}")
     run = VerifyRun(device=device, num_threads=threads, backup=False, progress=False)
     try:
+        options = gb.BenchOptions(work, num_threads=threads)
+        sources = gb.pseudo_scenes(pseudo, False, options, max_image_size)
+        sources += gb.pseudo_scenes(pseudo_one_camera, True, options, max_image_size)
+        sources += gb.strecha_scenes(strecha, threads) if strecha else []
+        scenes = [finetune_scene(folder) for folder in folders]
+        scenes += [bench_scene(scene, options) for scene in sources]
+        if not scenes:
+            raise click.UsageError("no scene: give FOLDERS, --pseudo or --strecha")
         rows = [
             row
             for seed in seeds
@@ -122,7 +214,7 @@ def main(scenes, weights, work, output, threads, seeds, device) -> None:
         ]
     except ScnetError as error:
         raise click.ClickException(str(error)) from None
-    text = baselines.table(rows, COLUMNS) + "\n\n" + baselines.method_summary(rows)
+    text = report(rows, {scene.name: scene.group for scene in scenes})
     click.echo(text)
     if output is not None:
         output.write_text(text + "\n")

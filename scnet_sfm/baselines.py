@@ -384,12 +384,35 @@ def method_summary(rows: Sequence[MethodResult]) -> str:
     variant and seed) and its bad pairs summed, as a markdown table."""
     lines = ["| method | mean AUC@5 | mean F | bad pairs |", "|---|---|---|---|"]
     for method in dict.fromkeys(row.method for row in rows):
-        own = [row.pairs for row in rows if row.method == method]
-        auc = sum(scores.auc[5.0] for scores in own) / len(own)
-        f_score = sum(scores.mean_pair_f_score for scores in own) / len(own)
-        bad = sum(scores.bad_pairs for scores in own)
+        own = [row for row in rows if row.method == method]
+        auc, f_score = _mean_auc5_and_f(own)
+        bad = sum(row.pairs.bad_pairs for row in own)
         lines.append(f"| {method} | {auc:.2f} | {f_score:.3f} | {bad} |")
     return "\n".join(lines)
+
+
+def gap_summary(rows: Sequence[MethodResult], reference: str = "colmap") -> str:
+    """Per matching variant and method: its AUC@5 and F (in points) averaged over its rows
+    less ``reference``'s averaged over the same variant's rows, as a markdown table. Every
+    method must have the same scenes and seeds as the reference, or the means would differ
+    in what they average."""
+    lines = [
+        f"| matching | method | AUC@5 - {reference} | F - {reference} (points) |",
+        "|---|---|---|---|",
+    ]
+    for variant in dict.fromkeys(row.variant for row in rows):
+        own = [row for row in rows if row.variant == variant]
+        base_auc, base_f = _mean_auc5_and_f([row for row in own if row.method == reference])
+        for method in dict.fromkeys(row.method for row in own if row.method != reference):
+            auc, f_score = _mean_auc5_and_f([row for row in own if row.method == method])
+            gaps = f"{auc - base_auc:+.2f} | {100 * (f_score - base_f):+.2f}"
+            lines.append(f"| {variant} | {method} | {gaps} |")
+    return "\n".join(lines)
+
+
+def _mean_auc5_and_f(rows: Sequence[MethodResult]) -> tuple[float, float]:
+    auc = sum(row.pairs.auc[5.0] for row in rows) / len(rows)
+    return auc, sum(row.pairs.mean_pair_f_score for row in rows) / len(rows)
 
 
 def section_markers(name: str) -> tuple[str, str]:

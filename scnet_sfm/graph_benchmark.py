@@ -185,6 +185,31 @@ def pseudo_scene(
     return replace(scene, true_pairs=overlapping_pairs(ev.load_ground_truth(model)))
 
 
+def pseudo_scenes(
+    named_folders: Iterable[str], one_camera: bool, options: BenchOptions, max_image_size: int
+) -> list[BenchScene]:
+    """The :func:`pseudo_scene` of each ``NAME=FOLDER`` (:func:`named_folder`): one camera per
+    photo, or one for all the frames of a video (``one_camera``)."""
+    extraction = ExtractionOptions(
+        max_image_size=max_image_size,
+        single_camera=one_camera,
+        device="cpu",
+        num_threads=options.num_threads,
+    )
+    return [
+        pseudo_scene(name, folder, options, extraction)
+        for name, folder in map(named_folder, named_folders)
+    ]
+
+
+def named_folder(value: str) -> tuple[str, Path]:
+    """``NAME=FOLDER`` of an existing folder, as the benchmarks' ``--pseudo`` options take."""
+    name, separator, folder = value.partition("=")
+    if not (separator and name and Path(folder).is_dir()):
+        raise ConfigError(f"expected NAME=FOLDER of an existing folder, got {value!r}")
+    return name, Path(folder)
+
+
 def _build_pseudo_ground_truth(scene: BenchScene, options: BenchOptions) -> None:
     raw = raw_databases(scene, replace(options, matchings=("ratio",)))["ratio"]
     partial = scene.gt_path.with_name(f"{scene.gt_path.name}.partial")

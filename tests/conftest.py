@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -14,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+
+from scnet_sfm.epipolar import rotation_from_axis_angle
 
 
 @dataclass(frozen=True)
@@ -74,6 +77,26 @@ def make_synthetic_database(
 # without distortion.
 NUM_IMAGES = 6
 CAMERA_PARAMS = (1500.0, 320.0, 240.0, 0.0)
+
+
+def write_gt_json(reconstruction: pycolmap.Reconstruction, path: Path, tilt: dict | None = None):
+    """gt.json of a reconstruction; ``tilt`` maps image names to an extra rotation (degrees,
+    about the camera's x axis, centre kept)."""
+    entries = {}
+    for image in reconstruction.images.values():
+        pose = image.cam_from_world()
+        delta = rotation_from_axis_angle(np.radians([(tilt or {}).get(image.name, 0.0), 0, 0]))
+        camera = reconstruction.cameras[image.camera_id]
+        fx, fy, cx, cy = camera.params
+        entries[image.name] = {
+            "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+            "R": (delta @ pose.rotation.matrix()).tolist(),
+            "t": (delta @ pose.translation).tolist(),
+            "width": camera.width,
+            "height": camera.height,
+        }
+    path.write_text(json.dumps(entries))
+    return path
 
 
 def synthesize_image_set(folder: Path) -> pycolmap.Reconstruction:

@@ -312,6 +312,26 @@ def test_method_summary_averages_each_method_over_its_rows():
     ]
 
 
+def test_gap_summary_compares_each_method_with_colmap_per_matching():
+    def row(scene, variant, method, seed, auc, f_score):
+        pairs = scores(auc={5.0: auc}, mean_pair_f_score=f_score)
+        return MethodResult(scene, variant, method, seed, 1.0, pairs)
+
+    rows = [
+        row("a", "mnn", "colmap", 0, 90.0, 0.80),
+        row("a", "mnn", "small", 0, 96.0, 0.90),
+        row("b", "mnn", "colmap", 0, 80.0, 0.70),
+        row("b", "mnn", "small", 0, 82.0, 0.76),
+        row("a", "ratio", "colmap", 0, 95.0, 0.97),
+        row("a", "ratio", "small", 0, 94.5, 0.97),
+    ]
+    # mnn: AUC (96 + 82) / 2 - (90 + 80) / 2 = +4, F 0.83 - 0.75 = +8 points.
+    assert baselines.gap_summary(rows).splitlines()[2:] == [
+        "| mnn | small | +4.00 | +8.00 |",
+        "| ratio | small | -0.50 | +0.00 |",
+    ]
+
+
 def test_replace_section_rewrites_only_between_the_markers(tmp_path):
     start, end = baselines.section_markers("benchmark_strecha")
     page = tmp_path / "benchmarks.md"

@@ -11,12 +11,12 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
+from conftest import write_gt_json
 
 from scnet_sfm import colmap
 from scnet_sfm import evaluate as ev
 from scnet_sfm.cli import main
 from scnet_sfm.colmap import ColmapDatabase
-from scnet_sfm.epipolar import rotation_from_axis_angle
 from scnet_sfm.errors import DatabaseError
 
 # --------------------------------------------------------------------------- fixtures
@@ -50,26 +50,6 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         "text": root / "text",
         "json": root / "gt.json",
     }
-
-
-def write_gt_json(reconstruction: pycolmap.Reconstruction, path: Path, tilt: dict | None = None):
-    """gt.json of a reconstruction; ``tilt`` maps image names to an extra rotation (degrees,
-    about the camera's x axis, centre kept)."""
-    entries = {}
-    for image in reconstruction.images.values():
-        pose = image.cam_from_world()
-        delta = rotation_from_axis_angle(np.radians([(tilt or {}).get(image.name, 0.0), 0, 0]))
-        camera = reconstruction.cameras[image.camera_id]
-        fx, fy, cx, cy = camera.params
-        entries[image.name] = {
-            "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
-            "R": (delta @ pose.rotation.matrix()).tolist(),
-            "t": (delta @ pose.translation).tolist(),
-            "width": camera.width,
-            "height": camera.height,
-        }
-    path.write_text(json.dumps(entries))
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import synthesize_image_set, write_gt_json
 
 from scnet_sfm.train import TrainConfig
 
@@ -58,6 +59,38 @@ def test_train_small_starts_each_stage_from_the_one_before_and_installs(tmp_path
     again = run_pipeline("train_small.py", *args, "--resume")
     assert again.returncode == 0, again.stderr
     assert installed.read_bytes() == (second / "weights.safetensors").read_bytes()
+
+
+def test_compare_weights_reports_held_apart_and_test_scenes_apart(tiny_weights, tmp_path):
+    # One rendered image set as both a held-apart scene (labelled by COLMAP's own model of
+    # it) and a test scene (its true cameras in gt.json).
+    test_scene = tmp_path / "strecha" / "synthetic-test"
+    truth = synthesize_image_set(test_scene / "images")
+    write_gt_json(truth, test_scene / "gt.json")
+    args = [
+        *("--pseudo-one-camera", f"held={test_scene / 'images'}"),
+        *("--strecha", str(tmp_path / "strecha"), "--weights", str(tiny_weights)),
+        *("--work", str(tmp_path / "work"), "--seed", "0", "--seed", "1", "--device", "cpu"),
+        *("--output", str(tmp_path / "table.md")),
+    ]
+    result = run_pipeline("compare_weights.py", *args)
+    assert result.returncode == 0, result.stderr
+    text = (tmp_path / "table.md").read_text()
+    rows = [line.split(" | ") for line in text.splitlines() if line.startswith("| held |")]
+    rows += [line.split(" | ") for line in text.splitlines() if line.startswith("| synthetic-")]
+    # 2 scenes x 2 matchings x 2 methods x 2 seeds, each verified on its own copy.
+    assert len(rows) == 16
+    assert {(r[1], r[2], r[3]) for r in rows} == {
+        (m, w, s) for m in ("mnn", "ratio") for w in ("colmap", tiny_weights.stem) for s in "01"
+    }
+    held, test = text.split("held-apart scenes (the rule):")[1].split("test scenes")
+    for section in (held, test):
+        gaps = [line for line in section.splitlines() if line.startswith("| mnn | tiny")]
+        assert len(gaps) == 1 and gaps[0].count("|") == 5
+    assert sorted(p.name for p in (tmp_path / "work" / "raw").iterdir()) == [
+        "held",
+        "synthetic-test",
+    ]
 
 
 def test_a_user_error_is_one_line_without_a_traceback(tmp_path):
