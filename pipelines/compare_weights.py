@@ -26,14 +26,19 @@ Raw databases are built once under ``--work/raw``. Each method verifies a fresh 
 raw database per seed: the ``colmap`` baseline (``scnet_sfm.baselines``) and ``scnet-sfm
 verify`` with its defaults (the view-graph stage included) and each weights file;
 ``scnet_sfm.evaluate`` scores the copy (for a pseudo scene, the pairs of images its model
-registered). A checkpoint's method name is ``<run folder>-<step>``; other weights are named by
-their stem. The output: every row, then per group of scenes the mean over its rows of each
-method (the rule reads the held-apart one) and each method's gap to COLMAP per matching.
+registered). A finished copy is kept with a record of what made it (the weights' content, the
+source of verify's decision and graph stage), and a rerun with the same ``--work`` only
+scores it again: a stopped comparison resumes, and adding weights costs only their rows. A
+checkpoint's method name is ``<run folder>-<step>``; other weights are named by their stem.
+The output: every row, then per group of scenes the mean over its rows of each method (the
+rule reads the held-apart one) and each method's gap to COLMAP per matching.
 
 The ratio variant of a pseudo scene is biased towards ``colmap``: the model was built from
 COLMAP's verification of exactly those matches. The mnn variant has no such bias.
 """
 
+import hashlib
+import json
 import zlib  # noqa: F401  (before pycolmap; see scnet_sfm/__init__.py)
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +48,7 @@ import click
 from scnet_sfm import baselines
 from scnet_sfm import evaluate as ev
 from scnet_sfm import graph_benchmark as gb
-from scnet_sfm.baselines import MethodResult, Verifier
+from scnet_sfm.baselines import MethodResult, MethodRun, Verifier
 from scnet_sfm.device import DEVICES
 from scnet_sfm.errors import DatabaseError, ScnetError
 from scnet_sfm.two_view import GeometryOptions
@@ -100,13 +105,57 @@ def bench_scene(scene: gb.BenchScene, options: gb.BenchOptions) -> Scene:
     return Scene(scene.name, group, gb.raw_databases(scene, options), scene.gt_path)
 
 
-def methods(weights: list[Path], run: VerifyRun, geometry: GeometryOptions) -> dict[str, Verifier]:
+@dataclass(frozen=True)
+class Method:
+    """One method of the comparison.
+
+    Attributes:
+        verify: verifies a database in place.
+        key: what its result depends on apart from the scene, matching and seed: for
+            scnet-sfm, the weights' content and the source of its decision and graph stage.
+    """
+
+    verify: Verifier
+    key: str
+
+
+def methods(weights: list[Path], run: VerifyRun, geometry: GeometryOptions) -> dict[str, Method]:
     """COLMAP's verification and verify's defaults with each weights file, by name."""
-    table = {"colmap": baselines.baseline_verifiers(geometry, run.num_threads)["colmap"]}
+    colmap = baselines.baseline_verifiers(geometry, run.num_threads)["colmap"]
+    table = {"colmap": Method(colmap, "colmap")}
+    code = f"pairwise={gb.PAIRWISE_SOURCE} graph={gb.GRAPH_SOURCE}"
     for path in weights:
         options = VerifyOptions(weights=path, geometry=geometry)
-        table[_label(path)] = baselines.scnet_verifier(options, run)
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+        table[_label(path)] = Method(
+            baselines.scnet_verifier(options, run), f"weights_sha256={digest} {code}"
+        )
     return table
+
+
+def verified_once(method: Method, raw: Path, copy: Path, gt: ev.GroundTruth) -> MethodRun:
+    """``method`` on a fresh copy of ``raw`` at ``copy``, evaluated; a copy that a run with
+    the same key finished (its ``.done.json`` record) is only evaluated again, from its
+    predictions cache, so that a stopped comparison resumes and new weights cost only their
+    own rows."""
+    record = copy.with_name(f"{copy.name}.done.json")
+    done = _read_record(record) if copy.exists() else None
+    if done is not None and done["key"] == method.key:
+        return MethodRun(done["verify_seconds"], ev.evaluate_database(copy, gt, raw_path=raw))
+    record.unlink(missing_ok=True)
+    result = baselines.verify_and_evaluate(method.verify, raw, copy, gt)
+    partial = record.with_name(f"{record.name}.partial")
+    partial.write_text(json.dumps({"key": method.key, "verify_seconds": result.verify_seconds}))
+    partial.replace(record)  # a kill never leaves a record of an unfinished copy
+    return result
+
+
+def _read_record(path: Path) -> dict | None:
+    """A finished copy's record; None where there is none or it is unreadable (rerun)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def compare_scene(
@@ -116,10 +165,10 @@ def compare_scene(
     gt = ev.load_ground_truth(scene.ground_truth)
     rows = []
     for variant, raw in scene.databases.items():
-        for method, verify in methods(weights, run, GeometryOptions(random_seed=seed)).items():
-            copy = work / "runs" / scene.name / variant / f"{method}-seed{seed}.db"
-            result = baselines.verify_and_evaluate(verify, raw, copy, gt)
-            rows.append(result.row(scene.name, variant, method, seed))
+        for name, method in methods(weights, run, GeometryOptions(random_seed=seed)).items():
+            copy = work / "runs" / scene.name / variant / f"{name}-seed{seed}.db"
+            result = verified_once(method, raw, copy, gt)
+            rows.append(result.row(scene.name, variant, name, seed))
             click.echo(baselines.table_row(rows[-1], COLUMNS), err=True)
     return rows
 

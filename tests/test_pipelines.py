@@ -91,6 +91,17 @@ def test_compare_weights_reports_held_apart_and_test_scenes_apart(tiny_weights, 
         "held",
         "synthetic-test",
     ]
+    # A rerun scores the finished copies again without verifying them again; a copy whose
+    # record names other weights is verified again.
+    copies = sorted((tmp_path / "work" / "runs").rglob("*.db"))
+    written = {copy: copy.stat().st_mtime_ns for copy in copies}
+    stale = tmp_path / "work/runs/held/mnn" / f"{tiny_weights.stem}-seed1.db.done.json"
+    stale.write_text(stale.read_text().replace("weights_sha256=", "weights_sha256=0"))
+    again = run_pipeline("compare_weights.py", *args)
+    assert again.returncode == 0, again.stderr
+    assert (tmp_path / "table.md").read_text() == text
+    rewritten = [copy.name for copy in copies if copy.stat().st_mtime_ns != written[copy]]
+    assert rewritten == [f"{tiny_weights.stem}-seed1.db"]
 
 
 def test_a_user_error_is_one_line_without_a_traceback(tmp_path):
