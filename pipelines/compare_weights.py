@@ -51,6 +51,7 @@ from scnet_sfm import graph_benchmark as gb
 from scnet_sfm.baselines import MethodResult, MethodRun, Verifier
 from scnet_sfm.device import DEVICES
 from scnet_sfm.errors import DatabaseError, ScnetError
+from scnet_sfm.train.checkpoints import weights_label
 from scnet_sfm.two_view import GeometryOptions
 from scnet_sfm.verify import VerifyOptions, VerifyRun
 
@@ -127,7 +128,7 @@ def methods(weights: list[Path], run: VerifyRun, geometry: GeometryOptions) -> d
     for path in weights:
         options = VerifyOptions(weights=path, geometry=geometry)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        table[_label(path)] = Method(
+        table[weights_label(path)] = Method(
             baselines.scnet_verifier(options, run), f"weights_sha256={digest} {code}"
         )
     return table
@@ -183,13 +184,6 @@ def report(rows: list[MethodResult], groups: dict[str, str]) -> str:
     return text
 
 
-def _label(path: Path) -> str:
-    """A method name from a weights path: its file stem, with the run folder for checkpoints."""
-    if path.parent.name == "checkpoints":
-        return f"{path.parents[1].name}-{path.stem}"
-    return path.stem
-
-
 @click.command()
 @click.argument("folders", nargs=-1, type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option(
@@ -242,7 +236,7 @@ def main(
 ) -> None:  # fmt: skip
     """Compare COLMAP's verification and SC-Net WEIGHTS on held-apart and test scenes
     (FOLDERS: scene folders of pipelines/finetune_real.py)."""
-    labels = [_label(path) for path in weights]
+    labels = [weights_label(path) for path in weights]
     if len(set(labels)) != len(labels) or "colmap" in labels:
         raise click.ClickException(f"weights need distinct file names, got {labels}")
     run = VerifyRun(device=device, num_threads=threads, backup=False, progress=False)

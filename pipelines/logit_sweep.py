@@ -25,6 +25,7 @@ from scnet_sfm import colmap
 from scnet_sfm import evaluate as ev
 from scnet_sfm.device import DEVICES
 from scnet_sfm.errors import ScnetError
+from scnet_sfm.train.checkpoints import weights_label
 from scnet_sfm.verify import VerifyOptions
 
 HEADER = (
@@ -48,7 +49,7 @@ def sweep_row(scene: str, raw: Path, gt_path: Path, weights: Path, device: str) 
     true = sum(int(truths[p].labels.sum()) for p in scored)
     total = sum(len(logits[p]) for p in scored)
     return (
-        f"| {scene} | {weights.stem} | {sweep.mean_pair_f_score[best]:.3f} | "
+        f"| {scene} | {weights_label(weights)} | {sweep.mean_pair_f_score[best]:.3f} | "
         f"{sweep.thresholds[best]:g} | {sweep.mean_pair_f_score[at_zero]:.3f} | "
         f"{100 * kept / total:.0f} % | {100 * true / total:.0f} % |"
     )
@@ -72,6 +73,9 @@ WEIGHTS_FILE = click.Path(dir_okay=False, exists=True, path_type=Path)
 @click.option("--device", type=click.Choice(DEVICES), default="auto", show_default=True)
 @click.option("--output", type=click.Path(dir_okay=False, path_type=Path), default=None)
 def main(scenes, weights, device, output) -> None:
+    labels = [weights_label(path) for path in weights]
+    if len(set(labels)) != len(labels):
+        raise click.ClickException(f"weights need distinct names, got {labels}")
     try:
         rows = [
             sweep_row(name, raw, gt, path, device)

@@ -4,6 +4,7 @@ package; what they do is tested on the library functions they drive, tests/test_
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -139,6 +140,27 @@ def test_logit_sweep_prints_the_model_cards_measures(synthetic_scene, tiny_weigh
     assert 60 <= float(true.rstrip(" %")) <= 80  # the scene's matches are 70 % inliers
     bad = run_pipeline("logit_sweep.py", "--scene", "no-colon", "--weights", str(tiny_weights))
     assert bad.returncode == 2 and "NAME=RAW.db:GT" in bad.stderr
+    same_name = tmp_path / "copy" / tiny_weights.name
+    same_name.parent.mkdir()
+    shutil.copy(tiny_weights, same_name)
+    twice = run_pipeline("logit_sweep.py", *args[:4], "--weights", str(same_name))
+    assert twice.returncode == 1 and "distinct names" in twice.stderr
+
+
+def test_logit_sweep_names_checkpoints_by_their_run(synthetic_scene, tiny_weights, tmp_path):
+    model = tmp_path / "sparse"
+    model.mkdir()
+    synthetic_scene.reconstruction.write(str(model))
+    args = ["--scene", f"synthetic={synthetic_scene.database_path}:{model}"]
+    for run in ("rs", "rs_lowlr"):
+        checkpoint = tmp_path / run / "checkpoints" / "step_0001600.safetensors"
+        checkpoint.parent.mkdir(parents=True)
+        shutil.copy(tiny_weights, checkpoint)
+        args += ["--weights", str(checkpoint)]
+    result = run_pipeline("logit_sweep.py", *args)
+    assert result.returncode == 0, result.stderr
+    names = [line.split("|")[2].strip() for line in result.stdout.splitlines()[2:]]
+    assert names == ["rs-step_0001600", "rs_lowlr-step_0001600"]
 
 
 def test_device_train_brings_back_weights_or_the_latest_checkpoint(tmp_path):

@@ -36,7 +36,7 @@ from scnet_sfm.train import (
     train,
     validate_weights,
 )
-from scnet_sfm.train.checkpoints import metrics_row
+from scnet_sfm.train.checkpoints import RunPaths, checkpoint_paths, metrics_row, weights_label
 from scnet_sfm.train.validation import pose_errors, summarize
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
@@ -343,3 +343,12 @@ def test_fine_tuning_needs_init_weights(tmp_path):
     start = tmp_path / "start.safetensors"
     config = TrainConfig.for_fine_tuning(CONFIGS / "tiny_test.yaml", [f"init_weights={start}"])
     assert config.init_weights is not None
+
+
+def test_weights_label_tells_checkpoints_of_different_runs_apart(tmp_path):
+    config = TrainConfig()
+    runs = [RunPaths.create(tmp_path / run, config) for run in ("rs", "rs_lowlr")]
+    checkpoints = [checkpoint_paths(run, 1600)[0] for run in runs]
+    labels = [weights_label(path) for path in checkpoints]
+    assert labels == ["rs-step_0001600", "rs_lowlr-step_0001600"]
+    assert weights_label(runs[0].weights) == "weights"

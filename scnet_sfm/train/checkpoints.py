@@ -73,6 +73,15 @@ def checkpoint_paths(paths: RunPaths, step: int) -> tuple[Path, Path]:
     return stem.with_suffix(".safetensors"), stem.with_suffix(".pt")
 
 
+def weights_label(path: Path) -> str:
+    """A weights file's name in a comparison table: its stem, with the run folder before a
+    checkpoint's (in the default checkpoint folder), since every run names its checkpoints
+    the same way."""
+    if path.parent.name == TrainConfig.checkpoint_dir:
+        return f"{path.parents[1].name}-{path.stem}"
+    return path.stem
+
+
 def latest_checkpoint_step(paths: RunPaths) -> int | None:
     """The last step whose weights and optimizer state were both written."""
     steps = []
