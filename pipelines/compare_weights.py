@@ -37,6 +37,7 @@ The ratio variant of a pseudo scene is biased towards ``colmap``: the model was 
 COLMAP's verification of exactly those matches. The mnn variant has no such bias.
 """
 
+import functools
 import hashlib
 import json
 import zlib  # noqa: F401  (before pycolmap; see scnet_sfm/__init__.py)
@@ -127,11 +128,16 @@ def methods(weights: list[Path], run: VerifyRun, geometry: GeometryOptions) -> d
     code = f"pairwise={gb.PAIRWISE_SOURCE} graph={gb.GRAPH_SOURCE}"
     for path in weights:
         options = VerifyOptions(weights=path, geometry=geometry)
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
         table[weights_label(path)] = Method(
-            baselines.scnet_verifier(options, run), f"weights_sha256={digest} {code}"
+            baselines.scnet_verifier(options, run), f"weights_sha256={_digest(path)} {code}"
         )
     return table
+
+
+@functools.cache
+def _digest(path: Path) -> str:
+    """The weights' content hash, read once per run (every scene and seed asks for it)."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def verified_once(method: Method, raw: Path, copy: Path, gt: ev.GroundTruth) -> MethodRun:
@@ -165,8 +171,9 @@ def compare_scene(
     """Every method on both variants of one scene, with one RANSAC seed."""
     gt = ev.load_ground_truth(scene.ground_truth)
     rows = []
+    table = methods(weights, run, GeometryOptions(random_seed=seed))
     for variant, raw in scene.databases.items():
-        for name, method in methods(weights, run, GeometryOptions(random_seed=seed)).items():
+        for name, method in table.items():
             copy = work / "runs" / scene.name / variant / f"{name}-seed{seed}.db"
             result = verified_once(method, raw, copy, gt)
             rows.append(result.row(scene.name, variant, name, seed))
