@@ -28,6 +28,7 @@ from scnet_sfm.verify.graph import (
     GraphOptions,
     GraphPair,
     GraphVerdict,
+    _refined_pose,
     _sampson_forms,
     _within,
     keep_agreeing_pairs,
@@ -588,6 +589,28 @@ def test_re_verification_scores_translations_by_the_sampson_distance() -> None:
         squared = float(np.median(expected))  # half of the matches within
         within = _within(translations, normals, forms, squared)
         np.testing.assert_array_equal(within[:, column], expected < squared)
+
+
+def test_the_pose_refined_from_the_graphs_rotation_reaches_the_true_one() -> None:
+    """A pair's agreeing matches, the graph's rotation 4 degrees off: refined from it, the
+    pose is the true one and explains every match; with a pixel of noise, the matches it
+    explains are the ones within the threshold."""
+    rng = np.random.default_rng(3)
+    rotation, translation = perturbed(np.eye(3), 8.0, rng), np.array([1.0, 0.2, 0.1])
+    points = np.c_[rng.uniform(-2, 2, (60, 2)), rng.uniform(4, 8, 60)]
+    rays1 = points / points[:, 2:]
+    seen = points @ rotation.T + translation
+    rays2 = seen / seen[:, 2:]
+    camera = pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 800.0, 1600, 1200)
+    predicted = Rotation.from_rotvec(np.radians(4) * np.array([0, 0.6, 0.8])).as_matrix()
+    found, explained = _refined_pose((camera, camera), rays1, rays2, predicted @ rotation, 4 / 800)
+    assert np.degrees(Rotation.from_matrix(found @ rotation.T).magnitude()) < 0.05
+    assert explained == 60
+    rays2[:, :2] += rng.normal(0, 1 / 800, (60, 2))
+    _, explained = _refined_pose((camera, camera), rays1, rays2, predicted @ rotation, 4 / 800)
+    assert explained == 60
+    _, explained = _refined_pose((camera, camera), rays1, rays2, predicted @ rotation, 0.5 / 800)
+    assert 10 < explained < 50
 
 
 def test_component_labels_partition_the_graph_as_its_connected_components():

@@ -3,6 +3,7 @@ counted in the report, and never touches raw matches."""
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import replace
 
 import numpy as np
@@ -124,6 +125,34 @@ def test_a_rejected_pair_whose_matches_agree_with_the_graph_is_re_verified(verif
     error = Rotation.from_matrix(recovered.cam2_from_cam1.rotation.matrix() @ true_rotation.T)
     assert np.degrees(error.magnitude()) < 1.0
     assert load_journal(path)[wrong].num_inliers == len(recovered.inlier_matches)
+
+
+def test_a_pose_that_pycolmap_finds_off_the_graph_is_re_verified_if_the_graphs_fits(
+    verified, monkeypatch
+):
+    """A few dozen matches of a wide baseline can fit a second pose about as well, and
+    pycolmap's RANSAC returns either: here its pose is made 40 degrees off. The pose refined
+    from the graph's rotation explains as many of the matches, so the pair is re-verified
+    (without that fallback, it is not)."""
+    path = verified.database_path
+    wrong = wrong_pair(verified)
+    image_ids = pycolmap.pair_id_to_image_pair(wrong)
+    plant_wrong_rotation(path, *image_ids)
+    graph_module = importlib.import_module("scnet_sfm.verify.graph")
+    turn = Rotation.from_euler("x", 40, degrees=True).as_matrix()
+    posed = graph_module._calibrated_rotation
+    monkeypatch.setattr(
+        graph_module,
+        "_calibrated_rotation",
+        lambda *args: turn @ posed(*args),
+    )
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET)
+    assert (report.graph_rejected, report.graph_reverified) == (0, 1)
+    monkeypatch.setattr(graph_module, "_refined_pose", lambda *args: (turn, 10**6))
+    plant_wrong_rotation(path, *image_ids)
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET)
+    # A refined pose outside the bound re-verifies nothing: the agreeing test keeps the pair.
+    assert (report.graph_rejected, report.graph_reverified) == (0, 0)
 
 
 def bury_in_random_matches(path, pair_id: int, num_true: int | None = None) -> np.ndarray:

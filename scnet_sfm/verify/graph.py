@@ -1180,8 +1180,10 @@ def _graph_guided_geometry(
 ) -> pycolmap.TwoViewGeometry | None:
     """pycolmap's geometry of the raw matches that agree with the ``predicted``
     cam2_from_cam1 rotation for some translation (a two-point search, in the graph's
-    cameras), when it passes the pairwise tests (inlier floor, chance test) and its own
-    rotation is within ``max_error_deg`` of the predicted one; else None."""
+    cameras), when it passes the pairwise tests (inlier floor, chance test) and a pose within
+    ``max_error_deg`` of the predicted rotation explains it: its own, or else the pose refined
+    from the predicted rotation, where that explains at least as many of the agreeing matches
+    as the geometry's inliers; else None."""
     image_id1, image_id2 = pycolmap.pair_id_to_image_pair(pair_id)
     matches = _raw_matches(database, pair_id)
     rays1, rays2, threshold = _matched_rays(database, graph, pair_id, matches, geometry)
@@ -1218,8 +1220,50 @@ def _graph_guided_geometry(
     rotation = _calibrated_rotation(database, graph.cameras, image_id1, image_id2, candidate)
     if chance or rotation is None:
         return None
-    error = _angles_deg((rotation.T @ predicted)[None])[0]
-    return candidate if error <= max_error_deg else None
+    if _angles_deg((rotation.T @ predicted)[None])[0] <= max_error_deg:
+        return candidate
+    # A few dozen matches of a wide baseline often fit a second pose about as well as the
+    # true one, and pycolmap's RANSAC then returns either (docs/verification.md). The graph
+    # breaks the tie where the pose refined from its rotation stays within the bound and
+    # explains at least as many of these matches as pycolmap's model.
+    refined = _refined_pose(cameras, rays1[agree], rays2[agree], predicted, threshold)
+    if refined is None:
+        return None
+    rotation, explained = refined
+    close = _angles_deg((rotation.T @ predicted)[None])[0] <= max_error_deg
+    return candidate if close and explained >= len(candidate.inlier_matches) else None
+
+
+def _refined_pose(
+    cameras: tuple[pycolmap.Camera, pycolmap.Camera],
+    rays1: np.ndarray,
+    rays2: np.ndarray,
+    predicted: np.ndarray,
+    threshold: float,
+) -> tuple[np.ndarray, int] | None:
+    """The cam2_from_cam1 rotation that ``pycolmap.refine_relative_pose`` (tangent Sampson
+    error) reaches from the ``predicted`` rotation and the translation that best fits it, on
+    matched rays (M, 3) that agree with it, and how many of them the refined pose explains
+    within ``threshold``; None where the refinement fails."""
+    # t . ((R x1) x x2) = 0 for every agreeing match: t is the normals' null direction.
+    normals = np.cross(rays1 @ predicted.T, rays2)
+    translation = np.linalg.svd(normals)[2][-1]
+    start = pycolmap.Rigid3d(pycolmap.Rotation3d(predicted), translation)
+    pixels = [
+        camera.img_from_cam(rays) for camera, rays in zip(cameras, (rays1, rays2), strict=True)
+    ]
+    refined = pycolmap.refine_relative_pose(
+        start, cameras[0], pixels[0], cameras[1], pixels[1], np.ones(len(rays1), dtype=bool)
+    )
+    if refined is None:
+        return None
+    pose = refined["cam2_from_cam1"]
+    rotation = pose.rotation.matrix()
+    direction = pose.translation / np.linalg.norm(pose.translation)
+    normals = np.cross(rays1 @ rotation.T, rays2)
+    forms = _sampson_forms(rotation, rays1 @ rotation.T, rays2)
+    explained = _within(direction[None], normals, forms, threshold * threshold)
+    return rotation, int(explained.sum())
 
 
 def _matched_rays(
