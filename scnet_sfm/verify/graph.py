@@ -1014,6 +1014,7 @@ def _write_scratch_database(
 _TRANSLATION_SAMPLES = 2000
 _PRESCORED_MATCHES = 256  # matches every candidate translation is first scored on
 _FULLY_SCORED = 32  # candidates with the best such scores, then scored on every match
+_REFINED_MATCHES = 256  # agreeing matches a pose is refined on, at most
 
 
 def keep_agreeing_pairs(
@@ -1244,16 +1245,22 @@ def _refined_pose(
     """The cam2_from_cam1 rotation that ``pycolmap.refine_relative_pose`` (tangent Sampson
     error) reaches from the ``predicted`` rotation and the translation that best fits it, on
     matched rays (M, 3) that agree with it, and how many of them the refined pose explains
-    within ``threshold``; None where the refinement fails."""
+    within ``threshold``; None where the refinement fails. A pair of many agreeing matches is
+    refined on a seeded sample of them: its pose is fixed long before, and refining every
+    one of them was most of the tie-break's time (docs/performance.md)."""
+    sample = np.arange(len(rays1))
+    if len(sample) > _REFINED_MATCHES:
+        sample = np.random.default_rng(0).choice(len(sample), _REFINED_MATCHES, replace=False)
     # t . ((R x1) x x2) = 0 for every agreeing match: t is the normals' null direction.
-    normals = np.cross(rays1 @ predicted.T, rays2)
+    normals = np.cross(rays1[sample] @ predicted.T, rays2[sample])
     translation = np.linalg.svd(normals)[2][-1]
     start = pycolmap.Rigid3d(pycolmap.Rotation3d(predicted), translation)
     pixels = [
-        camera.img_from_cam(rays) for camera, rays in zip(cameras, (rays1, rays2), strict=True)
+        camera.img_from_cam(rays[sample])
+        for camera, rays in zip(cameras, (rays1, rays2), strict=True)
     ]
     refined = pycolmap.refine_relative_pose(
-        start, cameras[0], pixels[0], cameras[1], pixels[1], np.ones(len(rays1), dtype=bool)
+        start, cameras[0], pixels[0], cameras[1], pixels[1], np.ones(len(sample), dtype=bool)
     )
     if refined is None:
         return None
