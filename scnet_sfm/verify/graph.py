@@ -1267,8 +1267,8 @@ def _refined_pose(
     pose = refined["cam2_from_cam1"]
     rotation = pose.rotation.matrix()
     direction = pose.translation / np.linalg.norm(pose.translation)
-    normals = np.cross(rays1 @ rotation.T, rays2)
-    forms = _sampson_forms(rotation, rays1 @ rotation.T, rays2)
+    rotated = rays1 @ rotation.T
+    normals, forms = np.cross(rotated, rays2), _sampson_forms(rotation, rotated, rays2)
     explained = _within(direction[None], normals, forms, threshold * threshold)
     return rotation, int(explained.sum())
 
