@@ -13,14 +13,17 @@ pairs are wrong), every Strecha scene (images/ + gt.json) under ``--strecha`` (e
 true), and photo collections without ground truth (``--pseudo NAME=FOLDER``, one camera per
 photo; ``--pseudo-one-camera NAME=FOLDER`` for the frames of one camera) labelled by COLMAP's
 own model of them (``graph_benchmark.pseudo_scene``: pairs sharing 15 points are true, poses
-are the model's). The library (``scnet_sfm.graph_benchmark``) makes and caches the raw
-databases (ratio test and MNN), verifies a fresh copy of each with every method (``colmap``,
-``scnet``, ``scnet+graph``, ``colmap+graph``, and the ``oracle``: COLMAP's less the pairs the
-labels call wrong), counts wrong and true pairs, evaluates pose AUC@5 and maps each verified
-database with both pycolmap mappers, once per ``--mapping-seeds`` seed. Each (scene, matching,
-method) result is cached under ``<work>/results/``: a re-run after a kill only does what is
-missing (``--fresh`` recomputes). Outputs: the table on stdout and in ``--output``, the
-``bench_graph`` section of ``--docs``, every figure in ``<work>/results.json``.
+are the model's). ``--collection`` adds one more scene: every image of the Photo Tourism,
+Strecha and pseudo scenes in one database, one camera per image, where a pair across two of
+them is wrong (``graph_benchmark.collection_scene``; not mapped). The library
+(``scnet_sfm.graph_benchmark``) makes and caches the raw databases (ratio test and MNN),
+verifies a fresh copy of each with every method (``colmap``, ``scnet``, ``scnet+graph``,
+``colmap+graph``, and the ``oracle``: COLMAP's less the pairs the labels call wrong), counts
+wrong and true pairs, evaluates pose AUC@5 and maps each verified database with both pycolmap
+mappers, once per ``--mapping-seeds`` seed. Each (scene, matching, method) result is cached
+under ``<work>/results/``: a re-run after a kill only does what is missing (``--fresh``
+recomputes). Outputs: the table on stdout and in ``--output``, the ``bench_graph`` section of
+``--docs``, every figure in ``<work>/results.json``.
 """
 
 import time
@@ -87,6 +90,11 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
     help="likewise, frames of one camera",
 )
 @click.option(
+    "--collection",
+    is_flag=True,
+    help="also every Photo Tourism, Strecha and pseudo image together in one database",
+)
+@click.option(
     "--max-image-size",
     default=1024,
     show_default=True,
@@ -120,7 +128,8 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
     help=f"also replace the {SECTION} section of this page (docs/benchmarks.md)",
 )
 def main(
-    work, seeds, phototourism, strecha, pseudo, pseudo_one_camera, max_image_size, matchings,
+    work, seeds, phototourism, strecha, pseudo, pseudo_one_camera, collection, max_image_size,
+    matchings,
     methods, mappers, mapping_seeds, weights, device, threads, seed, fresh, report_only, output,
     docs,
 ) -> None:  # fmt: skip
@@ -148,6 +157,9 @@ def main(
             scenes += gb.strecha_scenes(strecha, threads)
         scenes += gb.pseudo_scenes(pseudo, False, options, max_image_size)
         scenes += gb.pseudo_scenes(pseudo_one_camera, True, options, max_image_size)
+        if collection:
+            real = [scene for scene in scenes if scene.kind != "rendered"]
+            scenes.append(gb.collection_scene(real, work, max_image_size, threads))
         if not scenes:
             raise click.UsageError(
                 "no scene: give --rendered-seeds, --phototourism, --strecha or --pseudo"
@@ -165,7 +177,8 @@ def main(
         f"graph stage source {', '.join(gb.graph_sources(results)) or '-'} (hashes of "
         "verify/graph.py + verify/__init__.py). "
         "wrong = verified pairs with inlier precision < 0.5 "
-        "(rendered, Strecha, pseudo) or across landmarks (Photo Tourism); true kept = verified "
+        "(rendered, Strecha, pseudo) or across landmarks (Photo Tourism) or scenes "
+        "(collection); true kept = verified "
         "true pairs (renderer's pairs.json, every Strecha pair, same-landmark photos, pairs "
         "sharing 15 points in COLMAP's model of a pseudo scene) that are not wrong; both against "
         "COLMAP's on the same raw matches. graph cut = pairs the view-graph "

@@ -3,7 +3,8 @@ the mappers make of it, for COLMAP, pairwise scnet-sfm and both with the graph s
 
 ``pipelines/bench_graph.py`` is a thin driver over this module. Per scene
 (:class:`BenchScene`: a rendered doppelganger scene, the Photo Tourism mix, a Strecha scene,
-a photo collection labelled by COLMAP's own model of it),
+a photo collection labelled by COLMAP's own model of it, or the images of several of these in
+one database, :func:`collection_scene`),
 :func:`raw_databases` makes and caches the raw matches (``ratio``: COLMAP's ratio test and
 cross check; ``mnn``: mutual nearest neighbours). Each raw database is verified by every method
 of :data:`METHODS` on a fresh copy:
@@ -25,6 +26,8 @@ Figures (:class:`MethodResult`), pair labels by scene kind:
 - true pairs kept: verified pairs that are true (the renderer's ``pairs.json``; every Strecha
   pair; same-landmark Photo Tourism pairs; pairs of a pseudo scene that share points in its
   model, :func:`pseudo_scene`) and not wrong;
+- in a collection, a pair across two of its scenes is wrong, and a pair within one is judged
+  as that scene judges it (:func:`judge_collection`); a collection is not mapped;
 - both are shown against COLMAP's on the same raw database (:func:`results_table`);
 - pose AUC@5 where there is ground truth, the graph stage's seconds, and per mapper
   (incremental and global) and mapping seed (``BenchOptions.mapping_seeds``: both mappers vary
@@ -67,7 +70,9 @@ from .verify import VerifyOptions, VerifyRun, verify_database, verify_view_graph
 from .verify import graph as graph_module
 from .verify.graph import GraphOptions
 
-KINDS = ("rendered", "phototourism", "strecha", "pseudo")
+KINDS = ("rendered", "phototourism", "strecha", "pseudo", "collection")
+# A collection image is named <scene name><COLLECTION_SEPARATOR><its name in that scene>.
+COLLECTION_SEPARATOR = "__"
 MATCHINGS = ("ratio", "mnn")
 METHODS = ("colmap", "scnet", "scnet+graph", "colmap+graph", "oracle")
 _LANDMARK = re.compile(r"^(.+?)_\d+(?:_|$)")
@@ -98,6 +103,7 @@ class BenchScene:
         true_pairs: the image-name pairs that truly overlap (sorted tuples); None: every pair
             is true (Strecha) or the landmarks say (Photo Tourism).
         extraction: SIFT extraction settings.
+        members: the scenes whose images a collection holds (:func:`collection_scene`).
     """
 
     name: str
@@ -106,19 +112,33 @@ class BenchScene:
     gt_path: Path | None = None
     true_pairs: frozenset[tuple[str, str]] | None = None
     extraction: ExtractionOptions = field(default_factory=ExtractionOptions)
+    members: tuple[BenchScene, ...] = ()
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ConfigError(f"scene kind must be one of {KINDS}, got {self.kind!r}")
-        if self.kind != "phototourism" and self.gt_path is None:
+        if self.kind not in ("phototourism", "collection") and self.gt_path is None:
             raise ConfigError(f"a {self.kind} scene needs gt.json or a ground-truth model")
+        if (self.kind == "collection") != bool(self.members):
+            raise ConfigError("a collection, and only a collection, has member scenes")
 
     def is_true_pair(self, name1: str, name2: str) -> bool:
+        if self.kind == "collection":
+            (member1, own1), (member2, own2) = self.member_of(name1), self.member_of(name2)
+            return member1 is member2 and member1.is_true_pair(own1, own2)
         if self.kind == "phototourism":
             return landmark_of(name1) == landmark_of(name2)
         if self.true_pairs is None:
             return True
         return tuple(sorted((name1, name2))) in self.true_pairs
+
+    def member_of(self, name: str) -> tuple[BenchScene, str]:
+        """A collection image's scene and its name there."""
+        scene_name, _, own = name.partition(COLLECTION_SEPARATOR)
+        for member in self.members:
+            if member.name == scene_name:
+                return member, own
+        raise ConfigError(f"{name!r} is not an image of collection {self.name!r}")
 
 
 def rendered_scene(work: Path, seed: int, num_threads: int = -1, options=None) -> BenchScene:
@@ -202,6 +222,52 @@ def pseudo_scenes(
     ]
 
 
+def collection_scene(
+    members: Sequence[BenchScene], work: Path, max_image_size: int = 1024, num_threads: int = -1
+) -> BenchScene:
+    """Every image of ``members`` in one scene, as one unordered collection of photos of
+    unrelated places: a pair across two members is wrong, a pair within one is judged as
+    that member judges it. The images are links under ``<work>/scenes/collection/images``
+    (made once, under a temporary name until complete), one camera per image (what COLMAP
+    gives photos by default), downscaled to ``max_image_size``."""
+    names = [member.name for member in members]
+    if len(members) < 2 or len(set(names)) != len(names):
+        raise ConfigError(f"a collection needs two or more distinct scenes, got {names}")
+    if any(COLLECTION_SEPARATOR in name for name in names):
+        raise ConfigError(f"scene names of a collection cannot hold {COLLECTION_SEPARATOR!r}")
+    folder = work / "scenes" / "collection" / "images"
+    if not folder.is_dir():
+        partial = folder.with_name(f"{folder.name}.partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        for member in members:
+            for image in sorted(p for p in member.image_dir.iterdir() if p.is_file()):
+                link = partial / f"{member.name}{COLLECTION_SEPARATOR}{image.name}"
+                link.symlink_to(image.resolve())
+        partial.replace(folder)
+    extraction = ExtractionOptions(
+        max_image_size=max_image_size, device="cpu", num_threads=num_threads
+    )
+    return BenchScene(
+        "collection", "collection", folder, extraction=extraction, members=tuple(members)
+    )
+
+
+def scene_ground_truth(scene: BenchScene) -> ev.GroundTruth | None:
+    """The scene's ground truth; a collection's is its members', images named as in it
+    (None where no member has any)."""
+    if scene.kind != "collection":
+        return ev.load_ground_truth(scene.gt_path) if scene.gt_path else None
+    views, files = {}, []
+    for member in scene.members:
+        truth = scene_ground_truth(member)
+        if truth is not None:
+            prefix = f"{member.name}{COLLECTION_SEPARATOR}"
+            views.update({prefix + name: view for name, view in truth.views.items()})
+            files += truth.files
+    return ev.GroundTruth(views, tuple(files)) if views else None
+
+
 def named_folder(value: str) -> tuple[str, Path]:
     """``NAME=FOLDER`` of an existing folder, as the benchmarks' ``--pseudo`` options take."""
     name, separator, folder = value.partition("=")
@@ -278,6 +344,31 @@ def is_true_kept(
     """Whether a verified pair counts as a true pair kept: ``is_true`` and not wrong."""
     not_wrong = prediction.precision >= bad_precision
     return not_wrong and is_true(prediction.image1, prediction.image2)
+
+
+def judge_collection(
+    database: Path, raw: Path, scene: BenchScene, gt: ev.GroundTruth | None
+) -> list[tuple[str, str, bool, bool]]:
+    """(name1, name2, wrong, true kept) of the verified pairs of a collection: a pair across
+    two of its scenes is wrong; a pair within one is judged as that scene is, by evaluate's
+    bad-pair rule (:func:`count_predictions`, which leaves out the images a pseudo scene's
+    model did not register) or by its labels (:func:`count_labelled`)."""
+    predictions = {}
+    if gt is not None:
+        for p in ev.evaluate_database(database, gt, raw_path=raw).predictions:
+            predictions[p.image1, p.image2] = predictions[p.image2, p.image1] = p
+    bad_precision = ev.EvaluateOptions().bad_precision
+    judged = []
+    for name1, name2 in verified_pair_names(database):
+        member1, member2 = scene.member_of(name1)[0], scene.member_of(name2)[0]
+        prediction = predictions.get((name1, name2))
+        if member1 is not member2 or member1.gt_path is None:
+            true = scene.is_true_pair(name1, name2)
+            judged.append((name1, name2, not true, true))
+        elif prediction is not None:
+            kept = is_true_kept(prediction, scene.is_true_pair, bad_precision)
+            judged.append((name1, name2, prediction.precision < bad_precision, kept))
+    return judged
 
 
 def verified_pair_names(database: Path) -> list[tuple[str, str]]:
@@ -537,7 +628,10 @@ def map_missing(
 
 
 def _missing_mappings(result: MethodResult, options: BenchOptions) -> list[tuple[str, int]]:
-    """The (mapper, seed) that ``options`` asks for and ``result`` lacks."""
+    """The (mapper, seed) that ``options`` asks for and ``result`` lacks; none for a
+    collection, whose models would be of several unrelated places."""
+    if result.kind == "collection":
+        return []
     return [
         (mapper, seed)
         for mapper in options.mappers
@@ -549,8 +643,12 @@ def _missing_mappings(result: MethodResult, options: BenchOptions) -> list[tuple
 def keep_true_pairs(database: Path, raw: Path, scene: BenchScene, gt: ev.GroundTruth | None) -> int:
     """Reject, in place, every verified pair that the benchmark does not count as a true pair
     kept (:func:`count_predictions` with ground truth, else :func:`count_labelled`): the
-    oracle database. Returns how many pairs lost their geometry."""
-    if gt is None:
+    oracle database; in a collection, :func:`judge_collection`'s. Returns how many pairs
+    lost their geometry."""
+    if scene.kind == "collection":
+        judged = judge_collection(database, raw, scene, gt)
+        wrong = [(name1, name2) for name1, name2, _, kept in judged if not kept]
+    elif gt is None:
         names = verified_pair_names(database)
         wrong = [(a, b) for a, b in names if not scene.is_true_pair(a, b)]
     else:
@@ -593,7 +691,11 @@ def run_method(
     if method == "oracle":
         keep_true_pairs(database, raw, scene, gt)
     auc5 = None
-    if gt is None:
+    if scene.kind == "collection":
+        judged = judge_collection(database, raw, scene, gt)
+        wrong = sum(pair_wrong for _, _, pair_wrong, _ in judged)
+        counts = PairCounts(len(judged), wrong, sum(kept for *_, kept in judged))
+    elif gt is None:
         counts = count_labelled(verified_pair_names(database), scene.is_true_pair)
     else:
         evaluation = ev.evaluate_database(database, gt, raw_path=raw)
@@ -658,7 +760,7 @@ def run_scene(
     """Every matching and method on one scene, each result from its cache where it has one;
     without ``compute``, only the cached results, whatever settings made them (what a report
     of a stopped run shows; :func:`graph_sources` says which stage made them)."""
-    gt = ev.load_ground_truth(scene.gt_path) if scene.gt_path else None
+    gt = scene_ground_truth(scene)
     results = []
     databases = None
     for matching in options.matchings:
@@ -830,11 +932,13 @@ __all__ = [
     "PairCounts",
     "cache_key",
     "centre_errors",
+    "collection_scene",
     "count_labelled",
     "count_predictions",
     "failures",
     "graph_sources",
     "is_true_kept",
+    "judge_collection",
     "keep_true_pairs",
     "landmark_of",
     "map_missing",
@@ -849,6 +953,7 @@ __all__ = [
     "run_database",
     "run_method",
     "run_scene",
+    "scene_ground_truth",
     "strecha_scenes",
     "verified_pair_names",
     "write_cached",

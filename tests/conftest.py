@@ -87,9 +87,9 @@ def write_gt_json(reconstruction: pycolmap.Reconstruction, path: Path, tilt: dic
         pose = image.cam_from_world()
         delta = rotation_from_axis_angle(np.radians([(tilt or {}).get(image.name, 0.0), 0, 0]))
         camera = reconstruction.cameras[image.camera_id]
-        fx, fy, cx, cy = camera.params
         entries[image.name] = {
-            "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+            # Any model's K (its distortion, zero in these scenes, is left out).
+            "K": camera.calibration_matrix().tolist(),
             "R": (delta @ pose.rotation.matrix()).tolist(),
             "t": (delta @ pose.translation).tolist(),
             "width": camera.width,

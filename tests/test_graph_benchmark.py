@@ -9,7 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from conftest import NUM_IMAGES, synthesize_image_set
+from conftest import NUM_IMAGES, synthesize_image_set, write_gt_json
 
 from scnet_sfm import colmap
 from scnet_sfm import evaluate as ev
@@ -357,3 +357,56 @@ def test_a_pseudo_scene_is_labelled_by_colmaps_own_model(
     (row,) = gb.run_scene(scene, options)
     assert row.kind == "pseudo" and row.auc5 is not None
     assert row.counts.true_kept == len(scene.true_pairs)
+
+
+def test_a_collection_judges_pairs_by_their_scenes() -> None:
+    photos = photo_scene()
+    rendered = gb.BenchScene(
+        "rendered-0", "rendered", Path("r"), Path("gt.json"), frozenset({("a.png", "b.png")})
+    )
+    collection = gb.BenchScene("collection", "collection", Path("c"), members=(photos, rendered))
+    assert collection.member_of("rendered-0__a.png") == (rendered, "a.png")
+    assert collection.is_true_pair("rendered-0__b.png", "rendered-0__a.png")
+    assert not collection.is_true_pair("rendered-0__a.png", "rendered-0__c.png")
+    assert collection.is_true_pair("phototourism__tower_1_2.jpg", "phototourism__tower_3_4.jpg")
+    # Across scenes never, even where the names alone would agree.
+    assert not collection.is_true_pair("phototourism__a.png", "rendered-0__a.png")
+    with pytest.raises(ConfigError, match="not an image"):
+        collection.member_of("elsewhere__a.png")
+    with pytest.raises(ConfigError, match="member"):
+        gb.BenchScene("collection", "collection", Path("c"))
+    with pytest.raises(ConfigError, match="member"):
+        gb.BenchScene("s", "strecha", Path("i"), Path("gt.json"), members=(photos,))
+    with pytest.raises(ConfigError, match="two or more"):
+        gb.collection_scene([photos], Path("work"))
+
+
+def test_a_collection_of_two_copies_of_one_scene_counts_their_pairs_wrong(
+    tmp_path: Path, tiny_weights: Path
+) -> None:
+    # The same images under two scene names: every pair across them matches like a true pair
+    # and is wrong by the collection's labels (doppelgangers that are perfect copies).
+    members = []
+    for name in ("first", "second"):
+        images = tmp_path / name / "images"
+        truth = synthesize_image_set(images)
+        gt = write_gt_json(truth, tmp_path / name / "gt.json")
+        members.append(gb.BenchScene(name, "strecha", images, gt))
+    work = tmp_path / "work"
+    scene = gb.collection_scene(members, work, num_threads=2)
+    links = sorted(p.name for p in scene.image_dir.iterdir())
+    assert len(links) == 2 * NUM_IMAGES and links[0].startswith("first__")
+    assert (scene.image_dir / links[0]).resolve().parent == members[0].image_dir.resolve()
+    options = gb.BenchOptions(
+        work, tiny_weights, "cpu", 2, GeometryOptions(random_seed=0),
+        matchings=("ratio",), methods=("colmap", "oracle"), mappers=("incremental",),
+    )  # fmt: skip
+    colmap_row, oracle_row = gb.run_scene(scene, options)
+    names = gb.verified_pair_names(gb.run_database(work, "collection", "ratio", "colmap"))
+    across = sum(scene.member_of(a)[0] is not scene.member_of(b)[0] for a, b in names)
+    assert across > 0 and colmap_row.counts.verified == len(names)
+    assert colmap_row.counts.wrong >= across
+    assert 0 < colmap_row.counts.true_kept <= len(names) - across
+    assert colmap_row.auc5 is None and colmap_row.mappings == ()  # a collection is not mapped
+    kept = colmap_row.counts.true_kept
+    assert oracle_row.counts == gb.PairCounts(kept, 0, kept)
