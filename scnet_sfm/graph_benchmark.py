@@ -229,14 +229,23 @@ def collection_scene(
     unrelated places: a pair across two members is wrong, a pair within one is judged as
     that member judges it. The images are links under ``<work>/scenes/collection/images``
     (made once, under a temporary name until complete), one camera per image (what COLMAP
-    gives photos by default), downscaled to ``max_image_size``."""
+    gives photos by default), downscaled to ``max_image_size``. A collection made of other
+    scenes in the same ``work`` is an error: its raw databases are cached under its name."""
     names = [member.name for member in members]
     if len(members) < 2 or len(set(names)) != len(names):
         raise ConfigError(f"a collection needs two or more distinct scenes, got {names}")
     if any(COLLECTION_SEPARATOR in name for name in names):
         raise ConfigError(f"scene names of a collection cannot hold {COLLECTION_SEPARATOR!r}")
     folder = work / "scenes" / "collection" / "images"
-    if not folder.is_dir():
+    manifest = folder.with_name("members.json")
+    made_of = {member.name: str(member.image_dir.resolve()) for member in members}
+    if folder.is_dir():
+        if not manifest.is_file() or json.loads(manifest.read_text()) != made_of:
+            raise ConfigError(
+                f"the collection in {folder.parent} holds other scenes than {names}: "
+                "use another work folder, or delete that one"
+            )
+    else:
         partial = folder.with_name(f"{folder.name}.partial")
         shutil.rmtree(partial, ignore_errors=True)
         partial.mkdir(parents=True)
@@ -244,6 +253,7 @@ def collection_scene(
             for image in sorted(p for p in member.image_dir.iterdir() if p.is_file()):
                 link = partial / f"{member.name}{COLLECTION_SEPARATOR}{image.name}"
                 link.symlink_to(image.resolve())
+        manifest.write_text(json.dumps(made_of, indent=1))
         partial.replace(folder)
     extraction = ExtractionOptions(
         max_image_size=max_image_size, device="cpu", num_threads=num_threads

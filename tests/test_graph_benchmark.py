@@ -410,3 +410,7 @@ def test_a_collection_of_two_copies_of_one_scene_counts_their_pairs_wrong(
     assert colmap_row.auc5 is None and colmap_row.mappings == ()  # a collection is not mapped
     kept = colmap_row.counts.true_kept
     assert oracle_row.counts == gb.PairCounts(kept, 0, kept)
+    # Its raw databases are cached under its name: other scenes in the same work folder stop.
+    assert gb.collection_scene(members, work).image_dir == scene.image_dir
+    with pytest.raises(ConfigError, match="other scenes"):
+        gb.collection_scene([members[0], replace(members[1], name="third")], work)
