@@ -129,9 +129,8 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
 )
 def main(
     work, seeds, phototourism, strecha, pseudo, pseudo_one_camera, collection, max_image_size,
-    matchings,
-    methods, mappers, mapping_seeds, weights, device, threads, seed, fresh, report_only, output,
-    docs,
+    matchings, methods, mappers, mapping_seeds, weights, device, threads, seed, fresh,
+    report_only, output, docs,
 ) -> None:  # fmt: skip
     """Benchmark the view-graph stage on every scene given."""
     start = time.perf_counter()

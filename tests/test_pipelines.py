@@ -121,6 +121,13 @@ def test_a_user_error_is_one_line_without_a_traceback(tmp_path):
     )
     assert twice.returncode == 1 and "Traceback" not in twice.stderr
     assert twice.stderr.startswith("Error: mapping seeds must be distinct")
+    (tmp_path / "photos").mkdir()
+    alone = run_pipeline(
+        "bench_graph.py", "--work", str(tmp_path / "bench"), "--phototourism",
+        str(tmp_path / "photos"), "--collection",
+    )  # fmt: skip
+    assert alone.returncode == 1 and "Traceback" not in alone.stderr
+    assert alone.stderr.startswith("Error: a collection needs two or more distinct scenes")
 
 
 def test_logit_sweep_prints_the_model_cards_measures(synthetic_scene, tiny_weights, tmp_path):
