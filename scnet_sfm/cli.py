@@ -167,6 +167,12 @@ RECONSTRUCT_FLAGS = (
         "map left-over images into more models",
     ),
     KeyFlag(
+        "--min-model-size",
+        "min_model_size",
+        "fewest images of a model after the first (default: the mapper's, 10 or 3)",
+        int,
+    ),
+    KeyFlag(
         "--refine-intrinsics/--fix-intrinsics",
         "refine_intrinsics",
         "refine focal length and distortion (fix them for known intrinsics)",

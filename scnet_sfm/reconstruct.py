@@ -32,6 +32,9 @@ class ReconstructOptions:
     Attributes:
         mapper: incremental (COLMAP's mapper) or global (pycolmap's global mapper, GLOMAP).
         multiple_models: keep mapping the images left over into further models.
+        min_model_size: a model after the first is kept only with at least this many images;
+            None leaves each mapper's own (incremental 10, global 3). A small collection
+            loses its later models to the incremental mapper's 10 (the README's tip).
         refine_intrinsics: refine focal length and distortion in bundle adjustment; turn off
             for known intrinsics (``ExtractionOptions.camera_params``).
         num_threads: CPU threads; -1 uses all.
@@ -40,6 +43,7 @@ class ReconstructOptions:
 
     mapper: str = "incremental"
     multiple_models: bool = True
+    min_model_size: int | None = None
     refine_intrinsics: bool = True
     num_threads: int = -1
     random_seed: int = 0
@@ -47,10 +51,12 @@ class ReconstructOptions:
     def __post_init__(self) -> None:
         if self.mapper not in MAPPERS:
             raise ConfigError(f"mapper must be one of {MAPPERS}, got {self.mapper!r}")
+        if self.min_model_size is not None and self.min_model_size < 2:
+            raise ConfigError(f"min_model_size must be at least 2, got {self.min_model_size}")
 
     def incremental_options(self) -> pycolmap.IncrementalPipelineOptions:
         options = pycolmap.IncrementalPipelineOptions()
-        options.multiple_models = self.multiple_models
+        self._set_model_options(options)
         options.num_threads = self.num_threads
         options.random_seed = self.random_seed
         options.ba_refine_focal_length = self.refine_intrinsics
@@ -61,12 +67,17 @@ class ReconstructOptions:
 
     def global_options(self) -> pycolmap.GlobalPipelineOptions:
         options = pycolmap.GlobalPipelineOptions()
-        options.multiple_models = self.multiple_models
+        self._set_model_options(options)
         options.num_threads = self.num_threads
         options.random_seed = self.random_seed
         options.mapper.bundle_adjustment.refine_focal_length = self.refine_intrinsics
         options.mapper.bundle_adjustment.refine_extra_params = self.refine_intrinsics
         return options
+
+    def _set_model_options(self, options) -> None:
+        options.multiple_models = self.multiple_models
+        if self.min_model_size is not None:
+            options.min_model_size = self.min_model_size
 
 
 @dataclass(frozen=True)
@@ -240,17 +251,30 @@ def _map(
         colmap_errors("incremental mapping"),
         quiet_colmap(not progress),
     ):
+        on_initial_pair, on_next_image = registration_callbacks(bar)
         return pycolmap.incremental_mapping(
             database,
             image_dir,
             output_dir,
             options.incremental_options(),
-            initial_image_pair_callback=lambda: bar.update(2),
-            next_image_callback=lambda: bar.update(1),
+            initial_image_pair_callback=on_initial_pair,
+            next_image_callback=on_next_image,
         )
 
 
 def registration_bar(total: int, enabled: bool):
-    """Counts registrations (an initial pair registers two images); with several models
-    the count covers them all."""
+    """The images registered in the model being built, of all the database's."""
     return progress_bar(total, enabled, "register", "image")
+
+
+def registration_callbacks(bar):
+    """The incremental mapper's callbacks for :func:`registration_bar`: an initial pair
+    registers two images and starts a model, so the count starts again from two (counted
+    over all models, the images of models the mapper tried and discarded ran past the
+    total); each next image adds one."""
+
+    def on_initial_pair() -> None:
+        bar.reset()
+        bar.update(2)
+
+    return on_initial_pair, lambda: bar.update(1)

@@ -458,3 +458,43 @@ def test_camera_params_accept_a_comma_separated_string():
     options = ExtractionOptions(camera_params="1500, 320,240,0")
     assert options.camera_params == CAMERA_PARAMS
     assert options.reader_options().camera_params == "1500.0,320.0,240.0,0.0"
+
+
+def test_the_registration_bar_counts_the_model_being_built() -> None:
+    bar = stages.progress_bar(6, True, "register", "image")
+    on_initial_pair, on_next_image = reconstruct_stage.registration_callbacks(bar)
+    on_initial_pair()
+    for _ in range(3):
+        on_next_image()
+    assert bar.n == 5
+    # The mapper discards that model and starts another on the images left over: the count
+    # starts again rather than running past the images there are.
+    on_initial_pair()
+    on_next_image()
+    assert (bar.n, bar.total) == (3, 6)
+    bar.close()
+
+
+def test_a_later_model_is_kept_from_min_model_size_images(tmp_path: Path) -> None:
+    # Two unrelated scenes in one database (12 and 4 images): the incremental mapper's own
+    # minimum of 10 images drops the second model; min_model_size=3 keeps it.
+    database = tmp_path / "database.db"
+    for num_images, seed in ((12, 0), (4, 1)):
+        pycolmap.set_random_seed(seed)
+        options = pycolmap.SyntheticDatasetOptions()
+        options.num_rigs, options.num_cameras_per_rig = 1, 1
+        options.num_frames_per_rig, options.num_points3D = num_images, 200
+        with pycolmap.Database.open(database) as writer:
+            pycolmap.synthesize_dataset(options, writer)
+    sizes = {}
+    for minimum in (None, 3):
+        output = tmp_path / f"sparse-{minimum}"
+        mapping = ReconstructOptions(min_model_size=minimum, num_threads=2)
+        report = reconstruct(database, tmp_path, output, mapping, progress=False)
+        sizes[minimum] = sorted(model.registered_images for model in report.models)
+    assert sizes == {None: [12], 3: [4, 12]}
+    assert (
+        ReconstructOptions(min_model_size=3, mapper="global").global_options().min_model_size == 3
+    )
+    with pytest.raises(ConfigError, match="min_model_size"):
+        ReconstructOptions(min_model_size=1)
