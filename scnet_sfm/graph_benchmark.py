@@ -395,6 +395,18 @@ def verified_pair_names(database: Path) -> list[tuple[str, str]]:
 # --------------------------------------------------------------------------- results
 
 
+# What a mapping depends on besides its mapper, seed and threads: reconstruct's other
+# options. A cached mapping made under other ones is made again (:func:`map_missing`).
+MAPPING_SETTINGS = json.dumps(
+    {
+        key: value
+        for key, value in asdict(ReconstructOptions()).items()
+        if key not in ("mapper", "num_threads", "random_seed")
+    },
+    sort_keys=True,
+)
+
+
 @dataclass(frozen=True)
 class MappingResult:
     """One mapper on one verified database.
@@ -408,6 +420,8 @@ class MappingResult:
         seconds: mapping wall time.
         failure: why there is no model ("" when there is one).
         seed: the mapper's random seed.
+        settings: :data:`MAPPING_SETTINGS` when it was made ("": a cache from before they
+            were recorded).
     """
 
     mapper: str
@@ -418,6 +432,7 @@ class MappingResult:
     seconds: float = 0.0
     failure: str = ""
     seed: int = 0
+    settings: str = MAPPING_SETTINGS
 
 
 @dataclass(frozen=True)
@@ -458,7 +473,7 @@ class MethodResult:
     @classmethod
     def from_dict(cls, data: dict) -> MethodResult:
         # to_json writes infinite centre errors (under 3 aligned images) as null: None here.
-        mappings = tuple(MappingResult(**m) for m in data["mappings"])
+        mappings = tuple(MappingResult(**{"settings": "", **m}) for m in data["mappings"])
         return cls(**{**data, "counts": PairCounts(**data["counts"]), "mappings": mappings})
 
     def mappings_of(self, mapper: str) -> list[MappingResult]:
@@ -627,27 +642,32 @@ def map_database(
 def map_missing(
     result: MethodResult, scene: BenchScene, options: BenchOptions, gt: ev.GroundTruth | None
 ) -> MethodResult:
-    """``result`` with a mapping for every mapper and seed of ``options``: those it lacks are
-    mapped from its verified database."""
+    """``result`` with a mapping for every mapper and seed of ``options``: those it lacks, or
+    has under other :data:`MAPPING_SETTINGS`, are mapped from its verified database."""
     database = run_database(options.work, result.scene, result.matching, result.method)
+    current = tuple(m for m in result.mappings if m.settings == MAPPING_SETTINGS)
     mapped = tuple(
         map_database(database, scene, mapper, gt, options.num_threads, seed)
         for mapper, seed in _missing_mappings(result, options)
     )
-    return replace(result, mappings=result.mappings + mapped) if mapped else result
+    if not mapped and len(current) == len(result.mappings):
+        return result
+    return replace(result, mappings=current + mapped)
 
 
 def _missing_mappings(result: MethodResult, options: BenchOptions) -> list[tuple[str, int]]:
-    """The (mapper, seed) that ``options`` asks for and ``result`` lacks; none for a
-    collection, whose models would be of several unrelated places."""
+    """The (mapper, seed) that ``options`` asks for and ``result`` lacks or has under other
+    :data:`MAPPING_SETTINGS`; none for a collection, whose models would be of several
+    unrelated places."""
     if result.kind == "collection":
         return []
-    return [
-        (mapper, seed)
-        for mapper in options.mappers
-        for seed in options.mapping_seeds
-        if result.mapping(mapper, seed) is None
-    ]
+    missing = []
+    for mapper in options.mappers:
+        for seed in options.mapping_seeds:
+            mapping = result.mapping(mapper, seed)
+            if mapping is None or mapping.settings != MAPPING_SETTINGS:
+                missing.append((mapper, seed))
+    return missing
 
 
 def keep_true_pairs(database: Path, raw: Path, scene: BenchScene, gt: ev.GroundTruth | None) -> int:
@@ -933,6 +953,7 @@ def failures(results: Sequence[MethodResult]) -> list[str]:
 __all__ = [
     "GRAPH_SOURCE",
     "KINDS",
+    "MAPPING_SETTINGS",
     "MATCHINGS",
     "METHODS",
     "BenchOptions",

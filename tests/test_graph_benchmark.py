@@ -414,3 +414,24 @@ def test_a_collection_of_two_copies_of_one_scene_counts_their_pairs_wrong(
     assert gb.collection_scene(members, work).image_dir == scene.image_dir
     with pytest.raises(ConfigError, match="other scenes"):
         gb.collection_scene([members[0], replace(members[1], name="third")], work)
+
+
+def test_a_mapping_made_under_other_mapping_settings_is_made_again(small_run, monkeypatch):
+    scene, options, results = small_run
+    colmap_row = results[0]
+    (mapping,) = colmap_row.mappings
+    assert mapping.settings == gb.MAPPING_SETTINGS
+    # A cache from before the settings were recorded reads as made under other ones.
+    saved = colmap_row.to_dict()
+    del saved["mappings"][0]["settings"]
+    stale = gb.MethodResult.from_dict(json.loads(json.dumps(saved)))
+    assert stale.mappings[0].settings == ""
+    calls = []
+    real = gb.map_database
+    monkeypatch.setattr(gb, "map_database", lambda *a, **k: calls.append(a[2]) or real(*a, **k))
+    remapped = gb.map_missing(stale, scene, options, ev.load_ground_truth(scene.gt_path))
+    assert calls == ["incremental"]
+    assert [m.settings for m in remapped.mappings] == [gb.MAPPING_SETTINGS]
+    # Current settings: nothing to do.
+    calls.clear()
+    assert gb.map_missing(remapped, scene, options, None) is remapped and calls == []
