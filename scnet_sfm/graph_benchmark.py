@@ -39,8 +39,9 @@ Figures (:class:`MethodResult`), pair labels by scene kind:
 
 Every (scene, matching, method) result is cached as JSON under ``<work>/results/`` (written
 whole, so a kill leaves none half-written) and reused while its :func:`cache_key` matches:
-a re-run after a kill only does what is missing, and more mapping seeds only map the verified
-database again.
+a re-run after a kill only does what is missing, and more mapping seeds (or mappings made
+under other reconstruct options, :data:`MAPPING_SETTINGS`) only map the verified database
+again.
 """
 
 from __future__ import annotations
