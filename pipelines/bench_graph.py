@@ -2,28 +2,28 @@
 view-graph stage, on repeated-structure and mixed-landmark scenes, mapped with both mappers.
 
     nice python pipelines/bench_graph.py --work /tmp/bench_graph --rendered-seeds 0,1,2 \
-        --phototourism PHOTOS_DIR --strecha STRECHA_DIR \
+        --street-seeds 0,1,2 --phototourism PHOTOS_DIR --strecha STRECHA_DIR \
         --pseudo sacre_coeur=SACRE_COEUR_DIR --pseudo-one-camera freiburg=FRAMES_DIR \
         --output outputs/bench_graph.md --docs docs/benchmarks.md
 
-Scenes: ``--rendered-seeds`` doppelganger scenes rendered under ``--work``
-(``scnet_sfm.data.doppelganger``), the Photo Tourism mix ``--phototourism`` (a folder of photos;
-the landmark of a photo is its name before the first ``_<digits>`` part, and cross-landmark
-pairs are wrong), every Strecha scene (images/ + gt.json) under ``--strecha`` (every pair
-true), and photo collections without ground truth (``--pseudo NAME=FOLDER``, one camera per
-photo; ``--pseudo-one-camera NAME=FOLDER`` for the frames of one camera) labelled by COLMAP's
-own model of them (``graph_benchmark.pseudo_scene``: pairs sharing 15 points are true, poses
-are the model's). ``--collection`` adds one more scene: every image of the Photo Tourism,
-Strecha and pseudo scenes in one database, one camera per image, where a pair across two of
-them is wrong (``graph_benchmark.collection_scene``; not mapped). The library
-(``scnet_sfm.graph_benchmark``) makes and caches the raw databases (ratio test and MNN),
-verifies a fresh copy of each with every method (``colmap``, ``scnet``, ``scnet+graph``,
-``colmap+graph``, and the ``oracle``: COLMAP's less the pairs the labels call wrong), counts
-wrong and true pairs, evaluates pose AUC@5 and maps each verified database with both pycolmap
-mappers, once per ``--mapping-seeds`` seed. Each (scene, matching, method) result is cached
-under ``<work>/results/``: a re-run after a kill only does what is missing (``--fresh``
-recomputes). Outputs: the table on stdout and in ``--output``, the ``bench_graph`` section of
-``--docs``, every figure in ``<work>/results.json``.
+Scenes: ``--rendered-seeds`` doppelganger rings and ``--street-seeds`` streets of repeated facades,
+rendered under ``--work`` (``scnet_sfm.data.doppelganger``), the Photo Tourism mix
+``--phototourism`` (a folder of photos; the landmark of a photo is its name before the first
+``_<digits>`` part, and cross-landmark pairs are wrong), every Strecha scene (images/ + gt.json)
+under ``--strecha`` (every pair true), and photo collections without ground truth (``--pseudo
+NAME=FOLDER``, one camera per photo; ``--pseudo-one-camera NAME=FOLDER`` for the frames of one
+camera) labelled by COLMAP's own model of them (``graph_benchmark.pseudo_scene``: pairs sharing 15
+points are true, poses are the model's). ``--collection`` adds one more scene: every image of the
+Photo Tourism, Strecha and pseudo scenes in one database, one camera per image, where a pair across
+two of them is wrong (``graph_benchmark.collection_scene``; not mapped). The library
+(``scnet_sfm.graph_benchmark``) makes and caches the raw databases (ratio test and MNN), verifies a
+fresh copy of each with every method (``colmap``, ``scnet``, ``scnet+graph``, ``colmap+graph``, and
+the ``oracle``: COLMAP's less the pairs the labels call wrong), counts wrong and true pairs,
+evaluates pose AUC@5 and maps each verified database with both pycolmap mappers, once per
+``--mapping-seeds`` seed. Each (scene, matching, method) result is cached under ``<work>/results/``:
+a re-run after a kill only does what is missing (``--fresh`` recomputes). Outputs: the table on
+stdout and in ``--output``, the ``bench_graph`` section of ``--docs``, every figure in
+``<work>/results.json``.
 """
 
 import time
@@ -63,7 +63,13 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
     "--rendered-seeds",
     "seeds",
     multiple=True,
-    help="doppelganger scene seeds, comma-separated or repeated",
+    help="doppelganger ring seeds, comma-separated or repeated",
+)
+@click.option(
+    "--street-seeds",
+    "street_seeds",
+    multiple=True,
+    help="seeds of streets of repeated facades, comma-separated or repeated",
 )
 @click.option(
     "--phototourism",
@@ -128,9 +134,9 @@ def parse_seeds(values: tuple[str, ...]) -> list[int]:
     help=f"also replace the {SECTION} section of this page (docs/benchmarks.md)",
 )
 def main(
-    work, seeds, phototourism, strecha, pseudo, pseudo_one_camera, collection, max_image_size,
-    matchings, methods, mappers, mapping_seeds, weights, device, threads, seed, fresh,
-    report_only, output, docs,
+    work, seeds, street_seeds, phototourism, strecha, pseudo, pseudo_one_camera, collection,
+    max_image_size, matchings, methods, mappers, mapping_seeds, weights, device, threads, seed,
+    fresh, report_only, output, docs,
 ) -> None:  # fmt: skip
     """Benchmark the view-graph stage on every scene given."""
     start = time.perf_counter()
@@ -150,6 +156,7 @@ def main(
             for path in (work / "results").glob("**/*.json"):
                 path.unlink()
         scenes = [gb.rendered_scene(work, s, threads) for s in parse_seeds(seeds)]
+        scenes += [gb.street_scene(work, s, threads) for s in parse_seeds(street_seeds)]
         if phototourism is not None:
             scenes.append(gb.phototourism_scene(phototourism, max_image_size, threads))
         if strecha is not None:
@@ -161,7 +168,8 @@ def main(
             scenes.append(gb.collection_scene(real, work, max_image_size, threads))
         if not scenes:
             raise click.UsageError(
-                "no scene: give --rendered-seeds, --phototourism, --strecha or --pseudo"
+                "no scene: give --rendered-seeds, --street-seeds, --phototourism, --strecha "
+                "or --pseudo"
             )
         results = gb.run_benchmark(
             scenes, options, lambda line: click.echo(line, err=True), compute=not report_only
@@ -177,7 +185,7 @@ def main(
         "verify/graph.py + verify/__init__.py). "
         "wrong = verified pairs with inlier precision < 0.5 "
         "(rendered, Strecha, pseudo) or across landmarks (Photo Tourism) or scenes "
-        "(collection); true kept = verified "
+        "(collection), and rendered pairs that do not overlap; true kept = verified "
         "true pairs (renderer's pairs.json, every Strecha pair, same-landmark photos, pairs "
         "sharing 15 points in COLMAP's model of a pseudo scene) that are not wrong; both against "
         "COLMAP's on the same raw matches. graph cut = pairs the view-graph "

@@ -2,7 +2,8 @@
 the mappers make of it, for COLMAP, pairwise scnet-sfm and both with the graph stage.
 
 ``pipelines/bench_graph.py`` is a thin driver over this module. Per scene
-(:class:`BenchScene`: a rendered doppelganger scene, the Photo Tourism mix, a Strecha scene,
+(:class:`BenchScene`: a rendered doppelganger ring or street of repeated facades, the
+Photo Tourism mix, a Strecha scene,
 a photo collection labelled by COLMAP's own model of it, or the images of several of these in
 one database, :func:`collection_scene`),
 :func:`raw_databases` makes and caches the raw matches (``ratio``: COLMAP's ratio test and
@@ -23,6 +24,9 @@ Figures (:class:`MethodResult`), pair labels by scene kind:
 - wrong pairs: verified pairs whose inlier precision against the ground truth is below
   ``EvaluateOptions.bad_precision`` (evaluate's bad-pair rule; rendered, Strecha and pseudo
   scenes), or verified pairs of two different landmarks (Photo Tourism, :func:`landmark_of`);
+  on a rendered scene also every verified pair that does not truly overlap: a street's
+  cameras move along the facade, so matches of the same windows in other bays lie on the
+  true epipolar lines and pass the precision test while they join different places;
 - true pairs kept: verified pairs that are true (the renderer's ``pairs.json``; every Strecha
   pair; same-landmark Photo Tourism pairs; pairs of a pseudo scene that share points in its
   model, :func:`pseudo_scene`) and not wrong;
@@ -143,12 +147,25 @@ class BenchScene:
 
 
 def rendered_scene(work: Path, seed: int, num_threads: int = -1, options=None) -> BenchScene:
-    """The doppelganger scene of ``seed`` (``data.doppelganger.write_scene``), rendered once
+    """The doppelganger ring of ``seed`` (``data.doppelganger.write_scene``), rendered once
     into ``<work>/scenes/rendered-<seed>`` (under a temporary name until complete)."""
-    from .data.doppelganger import PAIRS_NAME, SceneOptions, write_scene
+    from .data.doppelganger import SceneOptions
 
-    options = options or SceneOptions(seed=seed)
-    folder = work / "scenes" / f"rendered-{seed}"
+    return _rendered(work, f"rendered-{seed}", options or SceneOptions(seed=seed), num_threads)
+
+
+def street_scene(work: Path, seed: int, num_threads: int = -1, options=None) -> BenchScene:
+    """The street of repeated facades of ``seed`` (``data.doppelganger.StreetOptions``),
+    rendered once into ``<work>/scenes/street-<seed>``."""
+    from .data.doppelganger import StreetOptions
+
+    return _rendered(work, f"street-{seed}", options or StreetOptions(seed=seed), num_threads)
+
+
+def _rendered(work: Path, name: str, options, num_threads: int) -> BenchScene:
+    from .data.doppelganger import PAIRS_NAME, write_scene
+
+    folder = work / "scenes" / name
     if not (folder / PAIRS_NAME).is_file():
         partial = folder.with_name(f"{folder.name}.partial")
         shutil.rmtree(partial, ignore_errors=True)
@@ -157,7 +174,7 @@ def rendered_scene(work: Path, seed: int, num_threads: int = -1, options=None) -
         partial.replace(folder)
     true_pairs = frozenset(tuple(p) for p in json.loads((folder / PAIRS_NAME).read_text()))
     return BenchScene(
-        f"rendered-{seed}",
+        name,
         "rendered",
         folder / "images",
         folder / "gt.json",
@@ -339,12 +356,17 @@ def count_predictions(
     predictions: Iterable[ev.PairPrediction],
     is_true: Callable[[str, str], bool],
     bad_precision: float = ev.EvaluateOptions().bad_precision,
+    overlap_required: bool = False,
 ) -> PairCounts:
     """Counts against the ground truth: a verified pair is wrong when its inlier precision is
-    below ``bad_precision`` (evaluate's bad pairs); a true pair is kept when verified, not
-    wrong and ``is_true``."""
+    below ``bad_precision`` (evaluate's bad pairs) or, with ``overlap_required`` (rendered
+    scenes, whose ``is_true`` is exact covisibility), when it is not ``is_true``; a true pair
+    is kept when verified, not wrong and ``is_true``."""
     verified = [p for p in predictions if p.verified]
-    wrong = sum(p.precision < bad_precision for p in verified)
+    wrong = sum(
+        p.precision < bad_precision or (overlap_required and not is_true(p.image1, p.image2))
+        for p in verified
+    )
     kept = sum(is_true_kept(p, is_true, bad_precision) for p in verified)
     return PairCounts(len(verified), wrong, kept)
 
@@ -730,7 +752,10 @@ def run_method(
         counts = count_labelled(verified_pair_names(database), scene.is_true_pair)
     else:
         evaluation = ev.evaluate_database(database, gt, raw_path=raw)
-        counts = count_predictions(evaluation.predictions, scene.is_true_pair)
+        overlap_required = scene.kind == "rendered"
+        counts = count_predictions(
+            evaluation.predictions, scene.is_true_pair, overlap_required=overlap_required
+        )
         auc5 = evaluation.pairs.auc[5.0]
     return MethodResult(
         scene.name,
@@ -987,6 +1012,7 @@ __all__ = [
     "run_scene",
     "scene_ground_truth",
     "strecha_scenes",
+    "street_scene",
     "verified_pair_names",
     "write_cached",
 ]

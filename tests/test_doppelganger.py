@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from scnet_sfm.data.doppelganger import SceneOptions, write_scene
+from scnet_sfm.data.doppelganger import SceneOptions, StreetOptions, write_scene
 from scnet_sfm.epipolar import essential_from_pose, relative_pose, sampson_error
 from scnet_sfm.errors import ConfigError
 from scnet_sfm.evaluate import load_ground_truth
@@ -16,6 +16,12 @@ from scnet_sfm.evaluate import load_ground_truth
 def scene(tmp_path_factory):
     options = SceneOptions(num_views=16, image_size=(320, 240), angle_jitter_deg=0.0)
     return write_scene(tmp_path_factory.mktemp("doppelganger"), options)
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    options = StreetOptions(num_views=8, num_bays=4, image_size=(320, 240), seed=3)
+    return write_scene(tmp_path_factory.mktemp("street"), options)
 
 
 def _homography_inliers(scene, index1: int, index2: int) -> tuple[np.ndarray, np.ndarray]:
@@ -67,14 +73,28 @@ def test_neighbours_overlap_and_close_the_ring(scene):
     assert all(scene.is_true_pair(names[i], names[(i + 1) % 16]) for i in range(16))
 
 
+def test_far_views_of_a_street_match_the_same_windows_in_other_bays(street):
+    # 8 views along 4 bays of 4 units, 9 units from the facade, 60 degrees wide: a view
+    # spans about 10 units of it, and views 0 and 2 share nothing with views 6 and 7...
+    names = street.names
+    far = [(i, j) for i in (0, 2) for j in (6, 7)]
+    assert not any(street.is_true_pair(names[i], names[j]) for i, j in far)
+    # ...yet they see the same windows, which SIFT matches consistently with one homography.
+    assert max(len(_homography_inliers(street, i, j)[0]) for i, j in far) >= 30
+    assert all(street.is_true_pair(names[i], names[i + 1]) for i in range(7))
+    neighbours = max(_share_off_the_true_geometry(street, i, i + 1) for i in range(0, 7, 2))
+    assert neighbours[0] >= 30 and neighbours[1] < 0.1
+
+
 def test_scene_folder_holds_images_and_ground_truth(scene):
     assert sorted(p.name for p in scene.image_dir.iterdir()) == sorted(scene.names)
     truth = load_ground_truth(scene.folder / "gt.json")
     assert set(truth.views) == set(scene.names)
 
 
-def test_same_seed_same_scene(tmp_path):
-    options = SceneOptions(num_views=4, image_size=(160, 120), seed=5)
+@pytest.mark.parametrize("layout", [SceneOptions, StreetOptions])
+def test_same_seed_same_scene(tmp_path, layout):
+    options = layout(num_views=4, image_size=(160, 120), seed=5)
     first, again = (
         write_scene(tmp_path / "first", options),
         write_scene(tmp_path / "again", options),
@@ -84,8 +104,12 @@ def test_same_seed_same_scene(tmp_path):
     assert (again.image_dir / again.names[0]).read_bytes() == image
 
 
-def test_cameras_inside_the_building_or_under_the_ground_are_refused():
+def test_cameras_in_the_building_on_the_facade_or_under_the_ground_are_refused():
     with pytest.raises(ConfigError, match="ring_radius"):
         SceneOptions(ring_radius=4.0)
     with pytest.raises(ConfigError, match="camera_height"):
         SceneOptions(camera_height=0.0)
+    with pytest.raises(ConfigError, match="street_distance"):
+        StreetOptions(street_distance=1.0)
+    with pytest.raises(ConfigError, match="at least 2 views"):
+        StreetOptions(num_bays=1)

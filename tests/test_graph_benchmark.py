@@ -14,7 +14,7 @@ from conftest import NUM_IMAGES, synthesize_image_set, write_gt_json
 from scnet_sfm import colmap
 from scnet_sfm import evaluate as ev
 from scnet_sfm import graph_benchmark as gb
-from scnet_sfm.data.doppelganger import SceneOptions
+from scnet_sfm.data.doppelganger import SceneOptions, StreetOptions
 from scnet_sfm.errors import ConfigError
 from scnet_sfm.extract import ExtractionOptions
 from scnet_sfm.two_view import GeometryOptions
@@ -87,6 +87,10 @@ def test_count_predictions_uses_the_bad_pair_rule() -> None:
     assert counts == gb.PairCounts(verified=4, wrong=2, true_kept=1)
     # The rule's threshold is evaluate's.
     assert gb.count_predictions(predictions, scene.is_true_pair, bad_precision=0.2).wrong == 0
+    # Where overlap is exact (rendered scenes), a verified pair that does not overlap is
+    # wrong however well its inliers fit the true epipolar geometry (a street's far views).
+    strict = gb.count_predictions(predictions, scene.is_true_pair, overlap_required=True)
+    assert strict == gb.PairCounts(verified=4, wrong=3, true_kept=1)
 
 
 def result(method: str, counts: gb.PairCounts, **kwargs) -> gb.MethodResult:
@@ -209,6 +213,18 @@ def small_run(tmp_path_factory: pytest.TempPathFactory, tiny_weights: Path):
     )
     results = gb.run_benchmark([scene], options)
     return scene, options, results
+
+
+def test_a_street_is_rendered_once_and_labelled_by_its_pairs(tmp_path: Path) -> None:
+    options = StreetOptions(num_views=4, num_bays=2, image_size=(160, 120), seed=4)
+    scene = gb.street_scene(tmp_path, 4, options=options)
+    assert (scene.name, scene.kind) == ("street-4", "rendered")
+    stored = json.loads((tmp_path / "scenes/street-4/pairs.json").read_text())
+    assert scene.true_pairs == frozenset(tuple(pair) for pair in stored)
+    image = scene.image_dir / "view_000.png"
+    written = image.stat().st_mtime_ns
+    assert gb.street_scene(tmp_path, 4, options=options) == scene
+    assert image.stat().st_mtime_ns == written
 
 
 def test_one_scene_end_to_end(small_run) -> None:

@@ -1,22 +1,31 @@
 """Repeated-structure scenes whose every true and false pair is known.
 
-A building stands on a tiled ground among a few small boxes: its front and back walls carry the
-same photo, its two side walls other photos, and every ground tile and box face its own crop.
-Cameras stand on a ring around it, above its roofline, and look down at its foot. A view of
-the front and a view of the back see the same picture, so SIFT matches them well and
-consistently with one homography, and those matches are wrong: these are the doppelganger
-pairs that pairwise verification accepts and multi-view verification must remove. Such a
-pair may still share some ground (a view from above sees the ground beyond the building), a
-true minority its pairwise model outvotes. Neighbouring views overlap truly, through the
-walls, the ground and the boxes, so the ring closes; the ground and the boxes give every pair
-structure off the walls' planes, without which neither of pycolmap's mappers reconstructs
-the ring even from its true pairs alone (docs/verification.md).
+Two layouts. The ring (:class:`SceneOptions`): a building stands on a tiled ground among a
+few small boxes: its front and back walls carry the same photo, its two side walls other
+photos, and every ground tile and box face its own crop. Cameras stand on a ring around it,
+above its roofline, and look down at its foot. A view of the front and a view of the back see
+the same picture, so SIFT matches them well and consistently with one homography, and those
+matches are wrong: these are the doppelganger pairs that pairwise verification accepts and
+multi-view verification must remove. Such a pair may still share some ground (a view from
+above sees the ground beyond the building), a true minority its pairwise model outvotes.
+Neighbouring views overlap truly, through the walls, the ground and the boxes, so the ring
+closes; the ground and the boxes give every pair structure off the walls' planes, without
+which neither of pycolmap's mappers reconstructs the ring even from its true pairs alone
+(docs/verification.md).
 
-``write_scene(folder, options)`` renders the views with :mod:`scnet_sfm.data.rendered`'s
-renderer and writes ``images/*.png``, ``gt.json`` (per image ``K``, world-to-camera ``R``,
-``t``, ``width``, ``height``: what ``scnet-sfm evaluate --gt`` reads) and ``pairs.json`` (the
-image pairs that truly overlap). A pair truly overlaps when a share of one view's surface
-pixels is seen, unoccluded, by the other (exact transfer through the renderer's depth).
+The street (:class:`StreetOptions`): a row of bays along one facade, the upper part of every
+bay one photo (its windows), the lower part its own (a shop front), tiled ground and boxes in
+front, and cameras walking along the street, facing the facade. Views far apart see the same
+windows in different bays: pycolmap verifies such a pair with one homography under the right
+rotation and a translation shifted by a whole number of bays, which no test of rotations can
+see. Views near each other overlap truly, though some of their window matches are shifted too.
+
+``write_scene(folder, options)`` renders either layout's views with
+:mod:`scnet_sfm.data.rendered`'s renderer and writes ``images/*.png``, ``gt.json`` (per image
+``K``, world-to-camera ``R``, ``t``, ``width``, ``height``: what ``scnet-sfm evaluate --gt``
+reads) and ``pairs.json`` (the image pairs that truly overlap). A pair truly overlaps when a
+share of one view's surface pixels is seen, unoccluded, by the other (exact transfer through
+the renderer's depth).
 """
 
 from __future__ import annotations
@@ -103,6 +112,58 @@ class SceneOptions:
             raise ConfigError(f"camera_height must be above the ground, got {self.camera_height}")
         if self.ground_tiles < 0 or self.num_clutter_boxes < 0:
             raise ConfigError("ground_tiles and num_clutter_boxes must be >= 0")
+
+
+@dataclass(frozen=True)
+class StreetOptions:
+    """One street of repeated facades.
+
+    Attributes:
+        num_views: cameras along the street, evenly spaced (plus jitter), from the first
+            bay's centre to the last's.
+        image_size: (width, height) of every view.
+        horizontal_fov_deg: field of view of every camera.
+        num_bays: bays along the facade.
+        bay_size: (width, height) of a bay, in scene units.
+        shop_share: the lower share of each bay's height that has a picture of its own.
+        street_distance: distance of the cameras from the facade.
+        camera_height: height of the cameras above the ground.
+        aim_height: height on the facade the cameras look at.
+        position_jitter: random change of a camera's place along the street, its height
+            (half of it) and its distance from the facade (three times it), at most.
+        yaw_jitter_deg: random turn of each camera left or right of facing the facade.
+        num_clutter_boxes: small boxes on the ground between the facade and the cameras.
+        min_covisible_fraction: a pair truly overlaps when at least this share of either
+            view's surface pixels is seen by the other.
+        seed: the scene's textures, jitter and photometric changes depend on it alone.
+        render: photometric ranges and textures (:class:`RenderOptions`).
+    """
+
+    num_views: int = 20
+    image_size: tuple[int, int] = (640, 480)
+    horizontal_fov_deg: float = 60.0
+    num_bays: int = 8
+    bay_size: tuple[float, float] = (4.0, 6.0)
+    shop_share: float = 0.5
+    street_distance: float = 9.0
+    camera_height: float = 2.0
+    aim_height: float = 1.8
+    position_jitter: float = 0.3
+    yaw_jitter_deg: float = 12.0
+    num_clutter_boxes: int = 12
+    min_covisible_fraction: float = 0.05
+    seed: int = 0
+    render: RenderOptions = field(default_factory=RenderOptions)
+
+    def __post_init__(self) -> None:
+        if self.num_views < 2 or self.num_bays < 2:
+            raise ConfigError("a street needs at least 2 views and 2 bays")
+        if not 0.0 <= self.shop_share < 1.0:
+            raise ConfigError(f"shop_share must be in [0, 1), got {self.shop_share}")
+        if self.street_distance <= 3 * self.position_jitter + 1.0:
+            raise ConfigError("street_distance must keep the cameras well off the facade")
+        if self.camera_height <= self.position_jitter / 2 or self.num_clutter_boxes < 0:
+            raise ConfigError("camera_height must stay above the ground, num_clutter_boxes >= 0")
 
 
 @dataclass(frozen=True)
@@ -242,13 +303,113 @@ def render_ring(rng, textures: list[np.ndarray], render: RenderOptions):
     return views, [photo for photo, _ in shots], [rendering for _, rendering in shots]
 
 
-def write_scene(folder: str | Path, options: SceneOptions | None = None) -> Scene:
-    """Render the scene into ``folder`` (images, gt.json, pairs.json) and return it."""
+def facade(textures: list[np.ndarray], options: StreetOptions, rng) -> list[Patch]:
+    """The bays along x (y points down, the ground at y = 0, the facade in the plane z = 0,
+    seen from +z): the upper part of every bay one picture, the lower part its own crop."""
+    width, height = options.bay_size
+    windows = textures[rng.integers(len(textures))]
+    shop = height * options.shop_share
+    # Seen from +z, image right is world -x: each bay's texture runs from its right corner.
+    left = np.array([-width, 0.0, 0.0])
+    patches = []
+    for bay in range(options.num_bays):
+        corner = np.array([(bay + 1) * width, -height, 0.0])
+        patches.append(Patch(corner, left, np.array([0.0, height - shop, 0.0]), windows))
+        if shop:
+            patches.append(
+                Patch(
+                    corner + np.array([0.0, height - shop, 0.0]),
+                    left,
+                    np.array([0.0, shop, 0.0]),
+                    _crop(textures, rng),
+                )
+            )
+    return patches
+
+
+def street_ground(textures: list[np.ndarray], options: StreetOptions, rng) -> list[Patch]:
+    """Tiles from the facade to behind the cameras, past both ends of the street, each its own
+    crop."""
+    side = options.bay_size[0]
+    start = -options.street_distance
+    length = options.num_bays * side + 2 * options.street_distance
+    depth = options.street_distance + 3 * options.position_jitter + side
+    patches = []
+    for col in range(math.ceil(length / side)):
+        for row in range(math.ceil(depth / side)):
+            corner = np.array([start + col * side, 0.0, row * side])
+            patches.append(
+                Patch(
+                    corner, np.array([side, 0, 0.0]), np.array([0, 0, side]), _crop(textures, rng)
+                )
+            )
+    return patches
+
+
+def street_clutter(textures: list[np.ndarray], options: StreetOptions, rng) -> list[Patch]:
+    """Boxes on the ground between the facade and the cameras, each face its own crop."""
+    length = options.num_bays * options.bay_size[0]
+    patches = []
+    for _ in range(options.num_clutter_boxes):
+        half = rng.uniform(0.4, 1.0, size=3)
+        centre = np.array(
+            [rng.uniform(0, length), -half[1], rng.uniform(1.0, options.street_distance / 2)]
+        )
+        turn = rotation_from_axis_angle(np.array([0.0, rng.uniform(-math.pi, math.pi), 0.0]))
+        patches += box_faces(centre, turn, half, lambda: _crop(textures, rng))
+    return patches
+
+
+def street_views(options: StreetOptions, rng) -> list[View]:
+    """Cameras walking along the street, each facing the facade, turned by up to
+    yaw_jitter_deg, looking at aim_height on it."""
+    width, height = options.image_size
+    focal = width / 2 / math.tan(math.radians(options.horizontal_fov_deg) / 2)
+    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    bay = options.bay_size[0]
+    jitter = options.position_jitter
+    views = []
+    for index in range(options.num_views):
+        along = bay / 2 + (options.num_bays - 1) * bay * index / (options.num_views - 1)
+        center = np.array(
+            [
+                along + rng.uniform(-jitter, jitter),
+                -options.camera_height + rng.uniform(-jitter, jitter) / 2,
+                options.street_distance + 3 * rng.uniform(-jitter, jitter),
+            ]
+        )
+        yaw = math.radians(rng.uniform(-1, 1) * options.yaw_jitter_deg)
+        target = center + options.street_distance * np.array([-math.sin(yaw), 0, -math.cos(yaw)])
+        target[1] = -options.aim_height
+        forward = (target - center) / np.linalg.norm(target - center)
+        right = np.cross(np.array([0.0, 1.0, 0.0]), forward)
+        right /= np.linalg.norm(right)
+        rotation = np.stack([right, np.cross(forward, right), forward])
+        views.append(View(K, rotation, -rotation @ center))
+    return views
+
+
+def street_layout(
+    textures: list[np.ndarray], options: StreetOptions, rng
+) -> tuple[list[Patch], list[View]]:
+    """The facade, the ground, the boxes and the cameras along the street."""
+    patches = facade(textures, options, rng)
+    patches += street_ground(textures, options, rng)
+    patches += street_clutter(textures, options, rng)
+    return patches, street_views(options, rng)
+
+
+_LAYOUTS = {SceneOptions: scene_layout, StreetOptions: street_layout}
+
+
+def write_scene(folder: str | Path, options: SceneOptions | StreetOptions | None = None) -> Scene:
+    """Render the scene (a ring by default) into ``folder`` (images, gt.json, pairs.json) and
+    return it."""
     options = options or SceneOptions()
     folder = Path(folder)
     rng = np.random.default_rng(options.seed)
     render = replace(options.render, image_size=options.image_size)
-    patches, views = scene_layout(load_textures(render), options, rng)
+    patches, views = _LAYOUTS[type(options)](load_textures(render), options, rng)
     names = tuple(f"view_{index:03d}.png" for index in range(len(views)))
     renderings = write_views(folder, patches, views, names, render, rng)
     true_pairs = frozenset(
