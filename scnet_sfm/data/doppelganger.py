@@ -46,7 +46,9 @@ from .rendered import (
     RenderOptions,
     View,
     box_faces,
+    intrinsics,
     load_textures,
+    look_at,
     photograph,
     transfer_errors,
 )
@@ -251,9 +253,7 @@ def clutter(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patc
 def ring_views(options: SceneOptions, rng) -> list[View]:
     """Cameras on a horizontal ring camera_height above the ground, each looking at a point
     near the building's axis, aim_height above the ground."""
-    width, height = options.image_size
-    focal = width / 2 / math.tan(math.radians(options.horizontal_fov_deg) / 2)
-    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    K = intrinsics(*options.image_size, math.radians(options.horizontal_fov_deg))
     ground_y = options.ground_y
     views = []
     for index in range(options.num_views):
@@ -263,11 +263,7 @@ def ring_views(options: SceneOptions, rng) -> list[View]:
         center[1] = ground_y - options.camera_height
         aim = np.array([0.0, ground_y - options.aim_height, 0.0])
         target = aim + rng.uniform(-1, 1, size=3) * options.aim_jitter * np.array([1.0, 0.5, 1.0])
-        forward = (target - center) / np.linalg.norm(target - center)
-        right = np.cross(np.array([0.0, 1.0, 0.0]), forward)
-        right /= np.linalg.norm(right)
-        rotation = np.stack([right, np.cross(forward, right), forward])
-        views.append(View(K, rotation, -rotation @ center))
+        views.append(View(K, *look_at(center, target)))
     return views
 
 
@@ -363,9 +359,7 @@ def street_clutter(textures: list[np.ndarray], options: StreetOptions, rng) -> l
 def street_views(options: StreetOptions, rng) -> list[View]:
     """Cameras walking along the street, each facing the facade, turned by up to
     yaw_jitter_deg, looking at aim_height on it."""
-    width, height = options.image_size
-    focal = width / 2 / math.tan(math.radians(options.horizontal_fov_deg) / 2)
-    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
+    K = intrinsics(*options.image_size, math.radians(options.horizontal_fov_deg))
     bay = options.bay_size[0]
     jitter = options.position_jitter
     views = []
@@ -381,11 +375,7 @@ def street_views(options: StreetOptions, rng) -> list[View]:
         yaw = math.radians(rng.uniform(-1, 1) * options.yaw_jitter_deg)
         target = center + options.street_distance * np.array([-math.sin(yaw), 0, -math.cos(yaw)])
         target[1] = -options.aim_height
-        forward = (target - center) / np.linalg.norm(target - center)
-        right = np.cross(np.array([0.0, 1.0, 0.0]), forward)
-        right /= np.linalg.norm(right)
-        rotation = np.stack([right, np.cross(forward, right), forward])
-        views.append(View(K, rotation, -rotation @ center))
+        views.append(View(K, *look_at(center, target)))
     return views
 
 

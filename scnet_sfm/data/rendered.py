@@ -354,11 +354,16 @@ def _pinhole(focal: float, width: int, height: int) -> np.ndarray:
     return np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
 
 
-def _intrinsics(width: int, height: int, fov: float) -> np.ndarray:
+def intrinsics(width: int, height: int, fov: float) -> np.ndarray:
+    """K of a pinhole camera whose horizontal field of view is ``fov`` radians."""
     return _pinhole(width / 2 / math.tan(fov / 2), width, height)
 
 
-def _look_at(center: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.ndarray, np.ndarray]:
+def look_at(
+    center: np.ndarray, target: np.ndarray, roll: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R, t) of a camera at ``center`` looking at ``target``, level (image y
+    along world +y, down) and then turned by ``roll`` radians about its axis."""
     z = target - center
     z /= np.linalg.norm(z)
     x = np.cross(np.array([0.0, 1.0, 0.0]), z)  # image y points down, like the first camera's
@@ -386,9 +391,9 @@ def random_view(rng, options: RenderOptions, fov: float) -> View:
         )
     large = rng.random() < options.large_roll_probability
     roll = np.deg2rad(180.0 if large else options.max_roll_deg) * rng.uniform(-1, 1)
-    rotation, translation = _look_at(center, target, roll)
+    rotation, translation = look_at(center, target, roll)
     width, height = options.image_size
-    return View(_intrinsics(width, height, fov), rotation, translation)
+    return View(intrinsics(width, height, fov), rotation, translation)
 
 
 # --------------------------------------------------------------------------- rendering
@@ -655,7 +660,7 @@ def render_scene(rng, textures: list[np.ndarray], options: RenderOptions):
     fov = np.deg2rad(rng.uniform(*options.horizontal_fov_deg))
     patches = random_scene(rng, textures, options, fov)
     width, height = options.image_size
-    views = [View(_intrinsics(width, height, fov), np.eye(3), np.zeros(3))]
+    views = [View(intrinsics(width, height, fov), np.eye(3), np.zeros(3))]
     for _ in range(options.views_per_scene - 1):
         zoom = rng.random() < options.zoom_change_probability
         view_fov = np.deg2rad(rng.uniform(*options.horizontal_fov_deg)) if zoom else fov
