@@ -2,10 +2,9 @@
 the mappers make of it, for COLMAP, pairwise scnet-sfm and both with the graph stage.
 
 ``pipelines/bench_graph.py`` is a thin driver over this module. Per scene
-(:class:`BenchScene`: a rendered doppelganger ring or street of repeated facades, the
-Photo Tourism mix, a Strecha scene,
-a photo collection labelled by COLMAP's own model of it, or the images of several of these in
-one database, :func:`collection_scene`),
+(:class:`BenchScene`: a rendered doppelganger ring or street of repeated facades, the Photo
+Tourism mix, a Strecha scene, a photo collection labelled by COLMAP's own model of it, or the
+images of several of these in one database, :func:`collection_scene`),
 :func:`raw_databases` makes and caches the raw matches (``ratio``: COLMAP's ratio test and
 cross check; ``mnn``: mutual nearest neighbours). Each raw database is verified by every method
 of :data:`METHODS` on a fresh copy:
@@ -25,8 +24,8 @@ Figures (:class:`MethodResult`), pair labels by scene kind:
   ``EvaluateOptions.bad_precision`` (evaluate's bad-pair rule; rendered, Strecha and pseudo
   scenes), or verified pairs of two different landmarks (Photo Tourism, :func:`landmark_of`);
   on a rendered scene also every verified pair that does not truly overlap: a street's
-  cameras move along the facade, so matches of the same windows in other bays lie on the
-  true epipolar lines and pass the precision test while they join different places;
+  cameras move along the facade, so matches of the same windows in other bays can lie near
+  the true epipolar lines and pass the precision test while they join different places;
 - true pairs kept: verified pairs that are true (the renderer's ``pairs.json``; every Strecha
   pair; same-landmark Photo Tourism pairs; pairs of a pseudo scene that share points in its
   model, :func:`pseudo_scene`) and not wrong;
@@ -363,12 +362,20 @@ def count_predictions(
     scenes, whose ``is_true`` is exact covisibility), when it is not ``is_true``; a true pair
     is kept when verified, not wrong and ``is_true``."""
     verified = [p for p in predictions if p.verified]
-    wrong = sum(
-        p.precision < bad_precision or (overlap_required and not is_true(p.image1, p.image2))
-        for p in verified
-    )
+    wrong = sum(is_wrong(p, is_true, bad_precision, overlap_required) for p in verified)
     kept = sum(is_true_kept(p, is_true, bad_precision) for p in verified)
     return PairCounts(len(verified), wrong, kept)
+
+
+def is_wrong(
+    prediction: ev.PairPrediction,
+    is_true: Callable[[str, str], bool],
+    bad_precision: float,
+    overlap_required: bool,
+) -> bool:
+    """Whether a verified pair counts as wrong (:func:`count_predictions`)."""
+    not_overlapping = overlap_required and not is_true(prediction.image1, prediction.image2)
+    return prediction.precision < bad_precision or not_overlapping
 
 
 def is_true_kept(
@@ -384,8 +391,9 @@ def judge_collection(
 ) -> list[tuple[str, str, bool, bool]]:
     """(name1, name2, wrong, true kept) of the verified pairs of a collection: a pair across
     two of its scenes is wrong; a pair within one is judged as that scene is, by evaluate's
-    bad-pair rule (:func:`count_predictions`, which leaves out the images a pseudo scene's
-    model did not register) or by its labels (:func:`count_labelled`)."""
+    bad-pair rule (:func:`is_wrong`, with overlap required in a rendered scene; evaluate leaves
+    out the images a pseudo scene's model did not register) or by its labels
+    (:func:`count_labelled`)."""
     predictions = {}
     if gt is not None:
         for p in ev.evaluate_database(database, gt, raw_path=raw).predictions:
@@ -394,13 +402,14 @@ def judge_collection(
     judged = []
     for name1, name2 in verified_pair_names(database):
         member1, member2 = scene.member_of(name1)[0], scene.member_of(name2)[0]
-        prediction = predictions.get((name1, name2))
         if member1 is not member2 or member1.gt_path is None:
             true = scene.is_true_pair(name1, name2)
             judged.append((name1, name2, not true, true))
-        elif prediction is not None:
+        elif (prediction := predictions.get((name1, name2))) is not None:
+            rendered = member1.kind == "rendered"
+            wrong = is_wrong(prediction, scene.is_true_pair, bad_precision, rendered)
             kept = is_true_kept(prediction, scene.is_true_pair, bad_precision)
-            judged.append((name1, name2, prediction.precision < bad_precision, kept))
+            judged.append((name1, name2, wrong, kept))
     return judged
 
 
@@ -752,9 +761,9 @@ def run_method(
         counts = count_labelled(verified_pair_names(database), scene.is_true_pair)
     else:
         evaluation = ev.evaluate_database(database, gt, raw_path=raw)
-        overlap_required = scene.kind == "rendered"
+        rendered = scene.kind == "rendered"
         counts = count_predictions(
-            evaluation.predictions, scene.is_true_pair, overlap_required=overlap_required
+            evaluation.predictions, scene.is_true_pair, overlap_required=rendered
         )
         auc5 = evaluation.pairs.auc[5.0]
     return MethodResult(
@@ -995,6 +1004,7 @@ __all__ = [
     "failures",
     "graph_sources",
     "is_true_kept",
+    "is_wrong",
     "judge_collection",
     "keep_true_pairs",
     "landmark_of",

@@ -16,9 +16,10 @@ which neither of pycolmap's mappers reconstructs the ring even from its true pai
 The street (:class:`StreetOptions`): a row of bays along one facade, the upper part of every
 bay one photo (its windows), the lower part its own (a shop front), tiled ground and boxes in
 front, and cameras walking along the street, facing the facade. Views far apart see the same
-windows in different bays: pycolmap verifies such a pair with one homography under the right
-rotation and a translation shifted by a whole number of bays, which no test of rotations can
-see. Views near each other overlap truly, though some of their window matches are shifted too.
+windows in different bays, and pycolmap verifies such a pair with one homography: its pose
+may be the true rotation with a translation some bays off, which no test of rotations can see,
+or the homography's other pose, turned alike for all such pairs (docs/verification.md). Views
+near each other overlap truly, though some of their window matches are shifted too.
 
 ``write_scene(folder, options)`` renders either layout's views with
 :mod:`scnet_sfm.data.rendered`'s renderer and writes ``images/*.png``, ``gt.json`` (per image
@@ -213,6 +214,13 @@ def _crop(textures: list[np.ndarray], rng) -> np.ndarray:
     )
 
 
+def _turned_box(textures: list[np.ndarray], centre: np.ndarray, half: np.ndarray, rng):
+    """A box on the ground turned about the vertical by a random angle, each face its own
+    crop."""
+    turn = rotation_from_axis_angle(np.array([0.0, rng.uniform(-math.pi, math.pi), 0.0]))
+    return box_faces(centre, turn, half, lambda: _crop(textures, rng))
+
+
 def ground(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patch]:
     """A square of tiles under the building and the cameras, each tile a different crop: the
     surface across the walls' planes that makes a pair's geometry more than a homography."""
@@ -245,8 +253,7 @@ def clutter(textures: list[np.ndarray], options: SceneOptions, rng) -> list[Patc
         radius = rng.uniform(inner, (inner + options.ring_radius) / 2)
         half = rng.uniform(0.4, 0.9, size=3)
         centre = np.array([radius * math.sin(angle), ground_y - half[1], radius * math.cos(angle)])
-        turn = rotation_from_axis_angle(np.array([0.0, rng.uniform(-math.pi, math.pi), 0.0]))
-        patches += box_faces(centre, turn, half, lambda: _crop(textures, rng))
+        patches += _turned_box(textures, centre, half, rng)
     return patches
 
 
@@ -351,8 +358,7 @@ def street_clutter(textures: list[np.ndarray], options: StreetOptions, rng) -> l
         centre = np.array(
             [rng.uniform(0, length), -half[1], rng.uniform(1.0, options.street_distance / 2)]
         )
-        turn = rotation_from_axis_angle(np.array([0.0, rng.uniform(-math.pi, math.pi), 0.0]))
-        patches += box_faces(centre, turn, half, lambda: _crop(textures, rng))
+        patches += _turned_box(textures, centre, half, rng)
     return patches
 
 
