@@ -453,14 +453,17 @@ def _verify_view(rrb):
 _KEPT_COLOR = (40, 200, 80)
 _REJECTED_COLOR = (230, 40, 40)
 _RECOVERED_COLOR = (40, 120, 230)
+_DISPUTED_COLOR = (250, 160, 0)
 # verify.graph.RECOVERED, written out: importing scnet_sfm.verify here would load torch.
 _RECOVERED = "recovered"
 
 
 def log_view_graph(opened: Recording, decision, names: dict[int, str]) -> None:
     """The view-graph stage's decision: images as labelled nodes on a circle (in name order),
-    kept pairs as green edges, rejected pairs as red edges labelled with the reason, and the
-    pairs it recovered (pairwise verification had rejected them) as blue edges."""
+    kept pairs as green edges, rejected pairs as red edges labelled with the reason, the
+    pairs it recovered (pairwise verification had rejected them) as blue edges, and over them
+    the disputed pairs (two near-equal explanations of the graph decided them differently)
+    as wide orange ones."""
     rr = _import_rerun()
     ids = sorted({i for v in decision.verdicts for i in _pair_images(v.pair_id)}, key=names.get)
     angles = 2 * math.pi * np.arange(len(ids)) / max(len(ids), 1)
@@ -475,16 +478,21 @@ def log_view_graph(opened: Recording, decision, names: dict[int, str]) -> None:
         "kept": [v for v in decision.verdicts if v.kept and v.reason != _RECOVERED],
         "recovered": [v for v in decision.verdicts if v.reason == _RECOVERED],
         "rejected": [v for v in decision.verdicts if not v.kept],
+        "disputed": [v for v in decision.verdicts if v.pair_id in decision.disputed],
     }
-    colors = {"kept": _KEPT_COLOR, "recovered": _RECOVERED_COLOR, "rejected": _REJECTED_COLOR}
+    colors = {
+        "kept": _KEPT_COLOR,
+        "recovered": _RECOVERED_COLOR,
+        "rejected": _REJECTED_COLOR,
+        "disputed": _DISPUTED_COLOR,
+    }
+    radii = {"kept": 0.4, "recovered": 0.4, "rejected": 0.8, "disputed": 1.2}
     for path, verdicts in groups.items():
         strips = [[position[i] for i in _pair_images(v.pair_id)] for v in verdicts]
         labels = [v.reason for v in verdicts] if path == "rejected" else None
         stream.log(
             f"verify/graph/{path}",
-            rr.LineStrips2D(
-                strips, colors=colors[path], labels=labels, radii=0.8 if path == "rejected" else 0.4
-            ),
+            rr.LineStrips2D(strips, colors=colors[path], labels=labels, radii=radii[path]),
             static=True,
         )
     opened.add_view(

@@ -196,6 +196,39 @@ def test_a_block_of_many_weak_pairs_does_not_turn_the_world(block_images: int) -
     assert counts == {("true", True): total["true"], ("doppelganger", False): 3 * block_images}
 
 
+def heavy_block_ring(seed: int) -> LabelledGraph:
+    """The ring with a block nearly as heavy as the true pairs it contradicts: images 1-6
+    matched, 250 inliers a pair, to those opposite as if the building were turned by 180
+    degrees (its front and back alike), and 15 random pairs between far-apart images
+    (unrelated photos), which the beliefs doubt, so averaging also starts from all pairs."""
+    rng = np.random.default_rng(seed)
+    graph, world_to_camera = true_ring(rng, noise_deg=1.0)
+    add_block(graph, world_to_camera, rng, 6, (170, 190), 180, 1.0, lambda: 250)
+    while sum(label == "random" for label in graph.labels.values()) < 15:
+        i, j = rng.choice(40, 2, replace=False)
+        if azimuth_gap(i, j) > 40:
+            graph.add(i + 1, j + 1, random_rotation(rng), "random", rng.integers(30, 200))
+    return graph
+
+
+def test_two_near_equal_explanations_are_reported_as_disputed() -> None:
+    graph = heavy_block_ring(seed=0)
+    decision = reject_inconsistent_pairs(graph.pairs)
+    counts = Counter((graph.labels[v.pair_id], v.kept) for v in decision.verdicts)
+    assert counts == {("true", True): 160, ("doppelganger", False): 18, ("random", False): 15}
+    # The true world wins, by little: the other outcome keeps the whole block and cuts 20
+    # true pairs of the ring for it. Those 38 pairs are the dispute.
+    disputed = Counter(graph.labels[p] for p in decision.disputed)
+    assert disputed == {"doppelganger": 18, "true": 20}
+    assert decision.disputed_image_ids == {
+        i for p in decision.disputed for i in pycolmap.pair_id_to_image_pair(p)
+    }
+    # Only a near tie is a dispute; and a block that clearly loses is none.
+    strict = reject_inconsistent_pairs(graph.pairs, GraphOptions(dispute_weight_share=0.999))
+    assert strict.disputed == frozenset()
+    assert reject_inconsistent_pairs(ring_scene(0).pairs).disputed == frozenset()
+
+
 def random_view_graph(num_images: int, pair_share: float, wrong_share: float, seed: int):
     """Random camera rotations; each pair present with ``pair_share``, and wrong (a random
     rotation) with ``wrong_share``; true pairs with 1 degree of noise per axis."""
@@ -343,6 +376,8 @@ def test_invalid_pairs_and_options_are_reported() -> None:
         GraphOptions(prior_right=1)
     with pytest.raises(ConfigError, match="cycle_noise_deg"):
         GraphOptions(cycle_noise_deg=0)
+    with pytest.raises(ConfigError, match="dispute_weight_share"):
+        GraphOptions(dispute_weight_share=1)
     assert reject_inconsistent_pairs([]).verdicts == ()
 
 

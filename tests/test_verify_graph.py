@@ -266,6 +266,31 @@ def test_cli_graph_flag_and_dry_run(verified, tiny_weights):
         assert wrong in db.verified_pair_ids()  # a dry run changes nothing
 
 
+def test_disputed_pairs_are_counted_named_and_kept_as_decided(verified, monkeypatch):
+    """The report names the images of the pairs two near-equal explanations decided
+    differently (tests/test_graph.py makes such graphs); the decision itself stands."""
+    import scnet_sfm.verify as verify_module
+
+    path = verified.database_path
+    with ColmapDatabase(path) as db:
+        disputed = sorted(db.verified_pair_ids())[1]
+        names = {image_id: image.name for image_id, image in db.images().items()}
+        verified_before = db.verified_pair_ids()
+    decide = verify_module.reject_inconsistent_pairs
+    monkeypatch.setattr(
+        verify_module,
+        "reject_inconsistent_pairs",
+        lambda pairs, options: replace(decide(pairs, options), disputed=frozenset({disputed})),
+    )
+    report = verify_view_graph(path, NO_CALIBRATION, QUIET)
+    images = sorted(names[i] for i in pycolmap.pair_id_to_image_pair(disputed))
+    assert (report.graph_disputed, report.graph_disputed_images) == (1, images)
+    assert "1 pair among 2 images were a near tie" in report.summary()
+    assert report.to_dict()["graph_disputed_images"] == images
+    with ColmapDatabase(path) as db:
+        assert db.verified_pair_ids() == verified_before  # reported, not removed
+
+
 def test_view_graph_recording(verified, tmp_path):
     pytest.importorskip("rerun")
     from scnet_sfm import viz
@@ -283,7 +308,9 @@ def test_view_graph_recording(verified, tmp_path):
             verified.database_path,
             NO_CALIBRATION,
             VerifyRun(progress=False, dry_run=True),
-            on_graph=lambda decision: viz.log_view_graph(opened, decision, names),
+            on_graph=lambda decision: viz.log_view_graph(
+                opened, replace(decision, disputed=frozenset({buried})), names
+            ),
         )
     found = rrd_entities(rrd)
     assert "Points2D:positions" in found["/verify/graph/images"]
@@ -291,6 +318,7 @@ def test_view_graph_recording(verified, tmp_path):
     assert len(rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:strips")[0]) == 1
     assert rrd_rows(rrd, "/verify/graph/rejected", "LineStrips2D:labels")[0] == ["rotation"]
     assert len(rrd_rows(rrd, "/verify/graph/recovered", "LineStrips2D:strips")[0]) == 1
+    assert len(rrd_rows(rrd, "/verify/graph/disputed", "LineStrips2D:strips")[0]) == 1
 
 
 def test_the_stage_judges_colmaps_own_verification_which_stores_no_poses(make_scene):

@@ -50,7 +50,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +128,8 @@ class VerifyReport:
     graph_rejected: int = 0
     graph_reverified: int = 0
     graph_recovered: int = 0
+    graph_disputed: int = 0
+    graph_disputed_images: list[str] = field(default_factory=list)
     graph_seconds: float = 0.0
     # Choosing the device and loading the weights: start-up, which a throughput leaves out.
     network_seconds: float = 0.0
@@ -167,6 +169,14 @@ class VerifyReport:
                 f"{self.graph_reverified} and recovered {self.graph_recovered} that pairwise "
                 f"verification rejected ({self.graph_seconds:.1f} s)"
                 if self.graph_pairs
+                else ""
+            )
+            + (
+                f"; {counted(self.graph_disputed, 'pair')} among "
+                f"{counted(len(self.graph_disputed_images), 'image')} were a near tie between "
+                "two explanations of the view graph (symmetric or repeated structure): check "
+                "the poses of those images (--json lists them)"
+                if self.graph_disputed
                 else ""
             )
             + (
@@ -596,6 +606,9 @@ def check_view_graph(
     report.graph_rejected = len(decision.rejected_pair_ids - recovered.keys())
     report.graph_reverified = len(recovered)
     report.graph_recovered = len(added)
+    report.graph_disputed = len(decision.disputed)
+    images = db.images()
+    report.graph_disputed_images = sorted(images[i].name for i in decision.disputed_image_ids)
     report.graph_seconds = time.perf_counter() - start
     if on_graph is not None:
         on_graph(decision)

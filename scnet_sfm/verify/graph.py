@@ -36,7 +36,9 @@ functions, used in this order:
      re-verified like a rejected pair (below). Every pair is measured, so a true pair that
      the beliefs doubted comes back. Averaging and filtering repeat until nothing changes.
   3. The beliefs may be wrong, so averaging also starts from all pairs, and the outcome that
-     keeps more pair weight wins.
+     keeps more pair weight wins. Where the other keeps nearly as much
+     (``dispute_weight_share``), the pairs they decide differently are reported as disputed:
+     the graph could not settle them.
 
   A pair is off the averaged rotations when it is wrong, and also when its matches are right
   but its pose is not (little parallax, most matches on one plane: pycolmap's F or H then
@@ -145,6 +147,13 @@ class GraphOptions:
             (:func:`keep_agreeing_pairs`): its matches are right and only its pairwise pose is
             not (little parallax, a plane). docs/verification.md measures the share on true
             and wrong pairs.
+        dispute_weight_share: the averagings from the believed pairs and from all pairs
+            (:func:`reject_inconsistent_pairs`, step 3) can end in different worlds, and the
+            one that keeps more pair weight wins. Where the other keeps at least this share of
+            the winner's weight, the graph holds two near-equal explanations (a symmetric
+            building, a doppelganger block as heavy as the true pairs around it) and the
+            choice is close to a guess: the pairs the two decide differently are reported as
+            disputed (``GraphDecision.disputed``), so that a user can check those images.
         seed: random seed of pycolmap's rotation averaging, for repeatable decisions.
     """
 
@@ -165,6 +174,7 @@ class GraphOptions:
     min_calibration_pairs: int = 3
     max_calibrated_closure_ratio: float = 3.0
     min_agreeing_share: float = 0.8
+    dispute_weight_share: float = 0.9
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -186,6 +196,7 @@ class GraphOptions:
             "prior_right": self.prior_right,
             "confirmed_belief": self.confirmed_belief,
             "min_agreeing_share": self.min_agreeing_share,
+            "dispute_weight_share": self.dispute_weight_share,
         }
         for name, value in open_unit.items():
             if not 0 < value < 1:
@@ -294,11 +305,15 @@ class GraphDecision:
             the final averaging placed; a component is joined by kept pairs on cycles, so two
             images only a bridge joins (one pair that nothing confirms: between two
             landmarks, say) are in different ones, whose rotations are unrelated.
+        disputed: pair ids that an outcome of nearly the winner's pair weight decided the
+            other way (``GraphOptions.dispute_weight_share``): two explanations of the graph
+            that it could not tell apart.
     """
 
     verdicts: tuple[GraphVerdict, ...]
     max_rotation_error_deg: float = GraphOptions.max_rotation_error_deg
     placed: Mapping[int, tuple[int, np.ndarray]] = field(default_factory=dict)
+    disputed: frozenset[int] = frozenset()
 
     def predicted_rotation(self, image_id1: int, image_id2: int) -> np.ndarray | None:
         """(3, 3) cam2_from_cam1 that the averaged rotations predict for any two images, None
@@ -307,6 +322,11 @@ class GraphDecision:
         if first is None or second is None or first[0] != second[0]:
             return None
         return second[1] @ first[1].T
+
+    @property
+    def disputed_image_ids(self) -> frozenset[int]:
+        """Images in a disputed pair: the ones whose poses a user should check."""
+        return frozenset(i for p in self.disputed for i in pycolmap.pair_id_to_image_pair(p))
 
     @property
     def rejected_pair_ids(self) -> frozenset[int]:
@@ -384,7 +404,7 @@ def reject_inconsistent_pairs(
     # (65 s against 3.6 s), and one thread is fast enough at this size. Limited once here:
     # each limit scans the loaded libraries (5 ms), and averaging runs once per component.
     with threadpool_limits(1, user_api="openmp"):
-        result = _decide(graph, belief, options)
+        result, disputed = _decide(graph, belief, options)
     bridges = _bridges(graph, result.kept)  # kept pairs on no cycle of kept pairs
     reasons = _reasons(result, bridges)
     num_triangles = np.bincount(triangles.ravel(), minlength=graph.num_edges)
@@ -400,7 +420,8 @@ def reject_inconsistent_pairs(
         )
         for e, pair in enumerate(pairs)
     )
-    return GraphDecision(verdicts, result.threshold, _placed(graph, result, bridges))
+    disputed_ids = frozenset(pairs[e].pair_id for e in np.flatnonzero(disputed))
+    return GraphDecision(verdicts, result.threshold, _placed(graph, result, bridges), disputed_ids)
 
 
 def _placed(
@@ -416,22 +437,29 @@ def _placed(
     }
 
 
-def _decide(graph: _Graph, belief: np.ndarray, options: GraphOptions) -> _Filtered:
+def _decide(
+    graph: _Graph, belief: np.ndarray, options: GraphOptions
+) -> tuple[_Filtered, np.ndarray]:
     """Averaging and filtering from the believed pairs, and from all pairs where some are
-    doubted: the outcome that keeps more pair weight."""
+    doubted: the outcome that keeps more pair weight, and (E,) the pairs the other outcome
+    decides the other way where it keeps at least ``options.dispute_weight_share`` of that
+    weight (GraphDecision.disputed)."""
     doubted = belief < 0.5
     result = _filter_by_averaging(graph, ~doubted, belief, options)
-    if doubted.any():
-        # Averaging also starts from all pairs, under the same threshold (a mostly wrong
-        # start would measure a loose one), and the outcome that keeps more pair weight
-        # wins: averaging all pairs is robust to many wrong pairs on its own, and noisy true
-        # triangles can doubt enough true pairs around a doppelganger block for the block to
-        # win an averaging that starts without them.
-        everything = _filter_by_averaging(
-            graph, np.ones_like(doubted), belief, options, result.threshold
-        )
-        result = max((result, everything), key=lambda r: graph.weights[r.kept].sum())
-    return result
+    if not doubted.any():
+        return result, np.zeros(graph.num_edges, dtype=bool)
+    # Averaging also starts from all pairs, under the same threshold (a mostly wrong start
+    # would measure a loose one), and the outcome that keeps more pair weight wins:
+    # averaging all pairs is robust to many wrong pairs on its own, and noisy true triangles
+    # can doubt enough true pairs around a doppelganger block for the block to win an
+    # averaging that starts without them.
+    everything = _filter_by_averaging(
+        graph, np.ones_like(doubted), belief, options, result.threshold
+    )
+    weights = [graph.weights[r.kept].sum() for r in (result, everything)]
+    winner, runner_up = (result, everything) if weights[0] >= weights[1] else (everything, result)
+    near_tie = min(weights) >= options.dispute_weight_share * max(weights)
+    return winner, (winner.kept != runner_up.kept) & near_tie
 
 
 @dataclass(frozen=True)
