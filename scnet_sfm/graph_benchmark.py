@@ -481,6 +481,8 @@ class MethodResult:
             matches that agree with the graph (kept with a new geometry); None likewise.
         graph_recovered: pairs pairwise verification rejected and the graph stage verified
             with the matches that agree with the graph; None likewise.
+        graph_disputed: pairs two near-equal explanations of the graph decided differently
+            (``GraphDecision.disputed``); None likewise, and in results cached before.
         mappings: one per mapper.
         key: :func:`cache_key` of the settings it was made with.
     """
@@ -498,6 +500,7 @@ class MethodResult:
     key: str = ""
     graph_reverified: int | None = None
     graph_recovered: int | None = None
+    graph_disputed: int | None = None
 
     def to_dict(self) -> dict:
         return ev.to_json(asdict(self))
@@ -780,6 +783,7 @@ def run_method(
         cache_key(options, method),
         None if report is None else getattr(report, "graph_reverified", 0),
         None if report is None else getattr(report, "graph_recovered", 0),
+        None if report is None else getattr(report, "graph_disputed", 0),
     )
 
 
@@ -929,6 +933,7 @@ TABLE_COLUMNS = (
     "true kept / COLMAP's",
     "AUC@5",
     "graph cut (re-verified) + recovered",
+    "graph disputed",
     "graph s",
     "verify s",
     "incr. reg",
@@ -959,6 +964,7 @@ def results_table(results: Sequence[MethodResult]) -> str:
             _share(r.counts.true_kept, reference and reference.true_kept),
             "-" if r.auc5 is None else f"{r.auc5:.1f}",
             "-" if r.graph_rejected is None else _graph_changes(r),
+            "-" if r.graph_disputed is None else str(r.graph_disputed),
             "-" if r.graph_seconds is None else f"{r.graph_seconds:.2f}",
             f"{r.verify_seconds:.1f}",
             _registered(incremental),

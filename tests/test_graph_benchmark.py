@@ -119,6 +119,7 @@ def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
             graph_rejected=18,
             graph_reverified=1,
             graph_recovered=2,
+            graph_disputed=3,
         ),
         result("colmap", gb.PairCounts(10, 0, 10), matching="mnn"),
     ]
@@ -129,11 +130,13 @@ def test_table_compares_with_colmap_on_the_same_raw_matches() -> None:
     assert columns["wrong / COLMAP's"] == "2 / 20 (10 %)"
     assert columns["true kept / COLMAP's"] == "10 / 10 (100 %)"
     assert columns["graph cut (re-verified) + recovered"] == "18 (1) + 2"
+    assert columns["graph disputed"] == "3"
     assert columns["incr. reg"] == "8/8"
     assert columns["incr. err med / max"] == "0.01 / 0.05"
     assert columns["global reg"] == "failed"
     mnn = dict(zip(gb.TABLE_COLUMNS, lines[4].strip("|").split("|"), strict=True))
     assert mnn["wrong / COLMAP's"].strip() == "0 / 0"  # no share of nothing
+    assert mnn["graph disputed"].strip() == "-"  # no graph stage, or cached before
     assert gb.failures(rows) == [f"s {m} {r} global (seed 0): no model" for m, r in [
         ("ratio", "colmap"), ("ratio", "scnet+graph"), ("mnn", "colmap")]]  # fmt: skip
 
