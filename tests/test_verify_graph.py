@@ -285,7 +285,7 @@ def test_disputed_pairs_are_counted_named_and_kept_as_decided(verified, monkeypa
     report = verify_view_graph(path, NO_CALIBRATION, QUIET)
     images = sorted(names[i] for i in pycolmap.pair_id_to_image_pair(disputed))
     assert (report.graph_disputed, report.graph_disputed_images) == (1, images)
-    assert "1 pair among 2 images were a near tie" in report.summary()
+    assert "1 pair among 2 images decided on a near tie" in report.summary()
     assert report.to_dict()["graph_disputed_images"] == images
     with ColmapDatabase(path) as db:
         assert db.verified_pair_ids() == verified_before  # reported, not removed

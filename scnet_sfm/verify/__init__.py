@@ -173,9 +173,9 @@ class VerifyReport:
             )
             + (
                 f"; {counted(self.graph_disputed, 'pair')} among "
-                f"{counted(len(self.graph_disputed_images), 'image')} were a near tie between "
-                "two explanations of the view graph (symmetric or repeated structure): check "
-                "the poses of those images (--json lists them)"
+                f"{counted(len(self.graph_disputed_images), 'image')} decided on a near tie "
+                "between two explanations of the view graph (symmetric or repeated structure): "
+                "check the poses of those images (--json lists them)"
                 if self.graph_disputed
                 else ""
             )
