@@ -781,9 +781,9 @@ def run_method(
         None if report is None else report.graph_rejected,
         (),
         cache_key(options, method),
-        None if report is None else getattr(report, "graph_reverified", 0),
-        None if report is None else getattr(report, "graph_recovered", 0),
-        None if report is None else getattr(report, "graph_disputed", 0),
+        None if report is None else report.graph_reverified,
+        None if report is None else report.graph_recovered,
+        None if report is None else report.graph_disputed,
     )
 
 
